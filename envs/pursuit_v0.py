@@ -1,0 +1,128 @@
+"""Pursuit: the agents chase one evading prey (supplement 4.3, 4.4).
+
+Team reward ``R = - min_i d_ie`` (distance from the prey to its nearest pursuer, after the
+move). The episode terminates when that distance falls below ``capture_radius`` (if
+``terminate_on_capture``), so a faster capture also means a higher return.
+
+Prey behaviour (defaults chosen so that capture is possible and comes sooner with
+coordination): with ``prey_policy="flee"`` the prey runs at ``prey_speed`` away from the
+pursuers that are within ``prey_sense_range``, along ``sum_j (p - x_j) / ||p - x_j||^2``
+(closer pursuers push harder), and stands still when none is near. Its default speed is
+0.9 times the pursuers' ``min(v_max)``: a single pursuer closes the gap slowly (a tenth of
+its speed), while pursuers that come from several sides cancel its escape direction and
+catch it much sooner. A prey at least as fast as every pursuer in a world without walls
+could flee forever, and a prototype with a 1.3x faster prey was not learnable. ``"random"``
+moves at ``prey_speed`` in a random direction each step; ``"static"`` never moves.
+
+The prey is observed at any distance by default (``prey_visual_range=inf``), as the
+supplement's observation always holds the prey terms ``(d_ie, cos, sin)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from envs.engine import SwarmEnv, sample_spawn
+
+PREY_POLICIES = ("flee", "random", "static")
+
+
+class PursuitEnv(SwarmEnv):
+    """Pursuit task.
+
+    :param prey_speed: prey speed; default ``0.9 * min(v_max)``
+    :param prey_policy: ``"flee"``, ``"random"`` or ``"static"``
+    :param prey_sense_range: the prey reacts to pursuers closer than this
+    :param capture_radius: capture distance
+    :param terminate_on_capture: end the episode at capture
+    :param prey_visual_range: range at which agents observe the prey
+    :param kwargs: the engine's arguments (see :class:`envs.engine.SwarmEnv`)
+    """
+
+    metadata = {**SwarmEnv.metadata, "name": "pursuit_v0"}
+    entity_types = ("prey",)
+    option_keys = ("prey_position", "prey_velocity")
+
+    def __init__(
+        self,
+        prey_speed: float | None = None,
+        prey_policy: str = "flee",
+        prey_sense_range: float = 1.0,
+        capture_radius: float = 0.1,
+        terminate_on_capture: bool = True,
+        prey_visual_range: float = np.inf,
+        **kwargs,
+    ) -> None:
+        if prey_policy not in PREY_POLICIES:
+            raise ValueError(f"prey_policy must be one of {PREY_POLICIES}, got {prey_policy!r}")
+        for name, value in (("prey_sense_range", prey_sense_range), ("capture_radius", capture_radius),
+                            ("prey_visual_range", prey_visual_range)):
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        self.prey_policy = prey_policy
+        self.prey_sense_range = float(prey_sense_range)
+        self.capture_radius = float(capture_radius)
+        self.terminate_on_capture = bool(terminate_on_capture)
+        self.prey_visual_range = float(prey_visual_range)
+        super().__init__(**kwargs)
+        self.prey_speed = 0.9 * float(self.v_max.min()) if prey_speed is None else float(prey_speed)
+        if not (np.isfinite(self.prey_speed) and self.prey_speed >= 0):
+            raise ValueError(f"prey_speed must be a finite number >= 0, got {prey_speed!r}")
+
+    @property
+    def prey_position(self) -> np.ndarray:
+        """``(2,)`` prey position."""
+        return self.entity_positions[0]
+
+    @property
+    def prey_velocity(self) -> np.ndarray:
+        """``(2,)`` prey velocity."""
+        return self.entity_velocities[0]
+
+    def _range_of(self, node_type: str) -> float:
+        return self.prey_visual_range if node_type == "prey" else self.visual_range
+
+    def _spawn_entities(self, options: dict[str, Any]) -> None:
+        default = sample_spawn(self._rng, 1, self.spawn_radius, self.spawn, self.spawn_angle)[0]
+        pos = self._option_array(options, "prey_position", (2,), default)
+        vel = self._option_array(options, "prey_velocity", (2,), np.zeros(2))
+        self.entity_positions, self.entity_velocities = pos[None].copy(), vel[None].copy()
+
+    def _prey_distances(self) -> np.ndarray:
+        diff = self.agent_positions - self.entity_positions[0]
+        return np.sqrt(diff[:, 0] ** 2 + diff[:, 1] ** 2)
+
+    def _move_entities(self) -> None:
+        velocity = np.zeros(2)
+        if self.prey_policy == "flee":
+            away = self.entity_positions[0] - self.agent_positions
+            d2 = (away**2).sum(axis=-1)
+            near = d2 < self.prey_sense_range**2
+            push = (away[near] / np.maximum(d2[near], 1e-12)[:, None]).sum(axis=0)
+            norm = np.linalg.norm(push)
+            if norm > 1e-12:
+                velocity = self.prey_speed * push / norm
+        elif self.prey_policy == "random":
+            phi = self._rng.uniform(-np.pi, np.pi)
+            velocity = self.prey_speed * np.array([np.cos(phi), np.sin(phi)])
+        self.entity_velocities = velocity[None]
+        self.entity_positions = self.entity_positions + velocity[None] * self.dt
+
+    def _reward(self, action: np.ndarray) -> float:
+        return -self._prey_distances().min()
+
+    def _terminated(self) -> bool:
+        return self.terminate_on_capture and bool(self._prey_distances().min() < self.capture_radius)
+
+
+def parallel_env(**kwargs) -> PursuitEnv:
+    """The Pursuit task as a PettingZoo ``ParallelEnv``."""
+    return PursuitEnv(**kwargs)
+
+
+def env(**kwargs):
+    """The Pursuit task as a PettingZoo ``AECEnv``."""
+    return parallel_to_aec(parallel_env(**kwargs))

@@ -1,0 +1,47 @@
+"""Rendezvous: the agents gather at one point (supplement 4.4).
+
+Team reward, shared by every agent at every step::
+
+    R = - sum_{i<j} d_ij - lambda * sum_i ||a_i||_2
+
+with distances after the move and ``a_i`` the applied (clipped) velocity command. There are
+no task entities: each agent observes the other agents inside its ``visual_range``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from envs.engine import SwarmEnv, pairwise_distances
+
+
+class RendezvousEnv(SwarmEnv):
+    """Rendezvous task.
+
+    :param action_penalty: ``lambda``, the weight of the action-magnitude penalty
+    :param kwargs: the engine's arguments (see :class:`envs.engine.SwarmEnv`)
+    """
+
+    metadata = {**SwarmEnv.metadata, "name": "rendezvous_v0"}
+
+    def __init__(self, action_penalty: float = 0.1, **kwargs) -> None:
+        if not np.isfinite(action_penalty) or action_penalty < 0:
+            raise ValueError(f"action_penalty must be a finite number >= 0, got {action_penalty!r}")
+        self.action_penalty = float(action_penalty)
+        super().__init__(**kwargs)
+
+    def _reward(self, action: np.ndarray) -> float:
+        dist = pairwise_distances(self.agent_positions, self.agent_positions)
+        pair_sum = np.triu(dist, k=1).sum()
+        return -pair_sum - self.action_penalty * np.sqrt((action**2).sum(axis=-1)).sum()
+
+
+def parallel_env(**kwargs) -> RendezvousEnv:
+    """The Rendezvous task as a PettingZoo ``ParallelEnv``."""
+    return RendezvousEnv(**kwargs)
+
+
+def env(**kwargs):
+    """The Rendezvous task as a PettingZoo ``AECEnv``."""
+    return parallel_to_aec(parallel_env(**kwargs))
