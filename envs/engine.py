@@ -11,41 +11,17 @@ symmetric only when the action stays inside the disc of radius ``min(v_max)``).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from envs import kernels
 from envs.layout import EGO_DIM, NODE_TYPES, GraphLayout
 
 SPAWNS = ("disc", "half_plane")
-
-
-def relative_geometry(
-    ego_pos: np.ndarray, ego_heading: np.ndarray, node_pos: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Relative positions, distances and heading angles from every ego to nodes.
-
-    :param ego_pos: ``(N, 2)`` ego positions
-    :param ego_heading: ``(N, 2)`` unit headings
-    :param node_pos: ``(N, S, 2)`` node positions seen by each ego
-    :return: ``rel (N, S, 2)``, ``dist (N, S)``, ``cos (N, S)``, ``sin (N, S)``; the angle
-        ``theta`` goes from the ego's heading to the line towards the node (0 at distance 0)
-    """
-    rel = node_pos - ego_pos[:, None, :]
-    dist = np.sqrt(rel[..., 0] ** 2 + rel[..., 1] ** 2)
-    inv = np.divide(1.0, dist, out=np.zeros_like(dist), where=dist > 0)
-    hx, hy = ego_heading[:, None, 0], ego_heading[:, None, 1]
-    cos = (hx * rel[..., 0] + hy * rel[..., 1]) * inv
-    sin = (hx * rel[..., 1] - hy * rel[..., 0]) * inv
-    return rel, dist, cos, sin
-
-
-def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(len(a), len(b))`` Euclidean distances between two point sets."""
-    diff = a[:, None, :] - b[None, :, :]
-    return np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
 
 
 def sample_spawn(
@@ -131,6 +107,7 @@ class SwarmEnv(ParallelEnv):
         self.agents: list[str] = []
         self._build_index_tables()
         self.observation_layout = GraphLayout(self._slot_types, self.extra_names)
+        self._row_size = self.observation_layout.size
         self.global_layout = GraphLayout(self._slot_types, self.extra_names)
         obs_space = spaces.Box(-np.inf, np.inf, (self.observation_layout.size,), np.float32)
         act_space = spaces.Box(-self.v_max.astype(np.float32), self.v_max.astype(np.float32), dtype=np.float32)
@@ -161,6 +138,10 @@ class SwarmEnv(ParallelEnv):
         onehot[np.arange(n + e), [NODE_TYPES.index(t) for t in node_types]] = 1.0
         self._slot_onehot = onehot[self._slot_nodes]  # (N, S, T)
         self._slot_range = np.array([self._range_of(t) for t in self._slot_types])  # (S,)
+        self._fields = GraphLayout(self._slot_types, self.extra_names).offsets()
+        #: the constant leading fields of every slot: present = 1 and the type one-hot
+        self._slot_template = np.concatenate([np.ones((n, n - 1 + e, 1)), self._slot_onehot], axis=-1)
+        self._slot_nodes = np.ascontiguousarray(self._slot_nodes)
 
     def _range_of(self, node_type: str) -> float:
         """Observation range of a node type; agents and obstacles use ``visual_range``."""
@@ -196,7 +177,8 @@ class SwarmEnv(ParallelEnv):
             if np.any(norm == 0):
                 raise ValueError("options['agent_headings']: headings must be non-zero vectors")
             headings = h / norm
-        self.agent_headings = self._headings_from(self.agent_velocities, headings)
+        speed = np.linalg.norm(self.agent_velocities, axis=-1, keepdims=True)
+        self.agent_headings = np.where(speed > 1e-9, self.agent_velocities / np.maximum(speed, 1e-12), headings)
         self._spawn_entities(options)
         self.timestep = 0
         self.agents = list(self.possible_agents)
@@ -206,10 +188,10 @@ class SwarmEnv(ParallelEnv):
     def step(self, actions: dict[str, np.ndarray]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        action = self._action_array(actions)
-        self.agent_velocities = action
-        self.agent_positions = self.agent_positions + action * self.dt
-        self.agent_headings = self._headings_from(action, self.agent_headings)
+        self.agent_positions, self.agent_velocities, self.agent_headings = kernels.integrate(
+            self.agent_positions, self.agent_headings, self._action_array(actions), self.v_max, self.dt
+        )
+        action = self.agent_velocities
         self._move_entities()
         self.timestep += 1
         reward = float(self._reward(action))
@@ -217,7 +199,7 @@ class SwarmEnv(ParallelEnv):
         truncated = self.timestep >= self.max_cycles and not terminated
         obs = self._observations()
         agents = self.agents
-        observations = {a: obs[i] for i, a in enumerate(agents)}
+        observations = dict(zip(agents, obs))
         rewards = dict.fromkeys(agents, reward)
         terminations = dict.fromkeys(agents, terminated)
         truncations = dict.fromkeys(agents, truncated)
@@ -254,27 +236,17 @@ class SwarmEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ observations
     def _observations(self, global_view: bool = False) -> np.ndarray:
-        """``(N, layout.size)`` float32 rows, built for all agents at once."""
-        n = self.n_agents
-        node_pos = np.concatenate([self.agent_positions, self.entity_positions])
-        node_vel = np.concatenate([self.agent_velocities, self.entity_velocities])
-        slot_pos = node_pos[self._slot_nodes]
-        rel, dist, cos, sin = relative_geometry(self.agent_positions, self.agent_headings, slot_pos)
-        present = np.ones_like(dist) if global_view else (dist <= self._slot_range).astype(np.float64)
-        parts = [
-            present[..., None],
-            self._slot_onehot,
-            rel,
-            node_vel[self._slot_nodes],
-            dist[..., None],
-            cos[..., None],
-            sin[..., None],
-        ]
+        """``(N, layout.size)`` float32 rows for all agents (see :func:`envs.kernels.observe`)."""
+        n, f = self.n_agents, self._fields
+        out = np.empty((n, self._row_size), dtype=np.float32)
+        dist = kernels.observe(self.agent_positions, self.agent_velocities, self.entity_positions,
+                               self.entity_velocities, self.agent_headings, self._slot_nodes,
+                               self._slot_template, self._slot_range, global_view, out)
         if self.extra_names:
-            parts.append(self._slot_extras(dist))
-        slots = np.concatenate(parts, axis=-1) * present[..., None]
-        ego = np.concatenate([self.agent_positions, self.agent_velocities], axis=-1)
-        return np.concatenate([ego, slots.reshape(n, -1)], axis=-1).astype(np.float32)
+            slots = out[:, EGO_DIM:].reshape(n, self.observation_layout.n_slots, -1)
+            visible = np.ones_like(dist) if global_view else (dist <= self._slot_range)
+            slots[..., f["extra"]] = self._slot_extras(dist) * visible[..., None]
+        return out
 
     def global_observations(self) -> np.ndarray:
         """``(N, global_layout.size)``: each agent's view of the whole state, ego first, all present."""
@@ -282,21 +254,17 @@ class SwarmEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ helpers
     def _action_array(self, actions: dict[str, np.ndarray]) -> np.ndarray:
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
-            raise ValueError(f"actions: missing an action for {missing}")
-        action = np.asarray([actions[a] for a in self.agents], dtype=np.float64)
+        """Stack and validate the actions (clipping to the box happens in :func:`kernels.integrate`)."""
+        try:
+            action = np.array([actions[a] for a in self.agents], dtype=np.float64)
+        except KeyError:
+            raise ValueError(f"actions: missing an action for {[a for a in self.agents if a not in actions]}") from None
         if action.shape != (self.n_agents, 2):
             raise ValueError(f"actions: each action must have shape (2,), got {action.shape[1:]}")
-        if not np.isfinite(action).all():
+        if not math.isfinite(action.sum()):
             bad = [a for a, row in zip(self.agents, action) if not np.isfinite(row).all()]
             raise ValueError(f"actions: NaN or inf in the action of {bad}")
-        return np.minimum(np.maximum(action, -self.v_max), self.v_max)
-
-    @staticmethod
-    def _headings_from(velocity: np.ndarray, previous: np.ndarray) -> np.ndarray:
-        speed = np.sqrt(velocity[:, 0] ** 2 + velocity[:, 1] ** 2)[:, None]
-        return np.where(speed > 1e-9, velocity / np.maximum(speed, 1e-12), previous)
+        return action
 
     @staticmethod
     def _option_array(options: dict, key: str, shape: tuple[int, ...], default: np.ndarray | None = None) -> np.ndarray:
@@ -331,4 +299,4 @@ class SwarmEnv(ParallelEnv):
         raise NotImplementedError
 
 
-__all__ = ["SwarmEnv", "relative_geometry", "pairwise_distances", "sample_spawn", "EGO_DIM"]
+__all__ = ["SwarmEnv", "sample_spawn"]

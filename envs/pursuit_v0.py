@@ -26,6 +26,7 @@ import numpy as np
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from envs.engine import SwarmEnv, sample_spawn
+from envs.kernels import distances_to, flee_velocity
 
 PREY_POLICIES = ("flee", "random", "static")
 
@@ -91,31 +92,24 @@ class PursuitEnv(SwarmEnv):
         vel = self._option_array(options, "prey_velocity", (2,), np.zeros(2))
         self.entity_positions, self.entity_velocities = pos[None].copy(), vel[None].copy()
 
-    def _prey_distances(self) -> np.ndarray:
-        diff = self.agent_positions - self.entity_positions[0]
-        return np.sqrt(diff[:, 0] ** 2 + diff[:, 1] ** 2)
-
     def _move_entities(self) -> None:
-        velocity = np.zeros(2)
         if self.prey_policy == "flee":
-            away = self.entity_positions[0] - self.agent_positions
-            d2 = (away**2).sum(axis=-1)
-            near = d2 < self.prey_sense_range**2
-            push = (away[near] / np.maximum(d2[near], 1e-12)[:, None]).sum(axis=0)
-            norm = np.linalg.norm(push)
-            if norm > 1e-12:
-                velocity = self.prey_speed * push / norm
+            velocity = flee_velocity(self.entity_positions[0], self.agent_positions, self.prey_sense_range,
+                                     self.prey_speed)
         elif self.prey_policy == "random":
             phi = self._rng.uniform(-np.pi, np.pi)
             velocity = self.prey_speed * np.array([np.cos(phi), np.sin(phi)])
+        else:
+            velocity = np.zeros(2)
         self.entity_velocities = velocity[None]
         self.entity_positions = self.entity_positions + velocity[None] * self.dt
+        self._nearest_distance = distances_to(self.agent_positions, self.entity_positions[0]).min()
 
     def _reward(self, action: np.ndarray) -> float:
-        return -self._prey_distances().min()
+        return -self._nearest_distance
 
     def _terminated(self) -> bool:
-        return self.terminate_on_capture and bool(self._prey_distances().min() < self.capture_radius)
+        return self.terminate_on_capture and bool(self._nearest_distance < self.capture_radius)
 
 
 def parallel_env(**kwargs) -> PursuitEnv:

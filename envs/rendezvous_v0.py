@@ -13,7 +13,8 @@ from __future__ import annotations
 import numpy as np
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from envs.engine import SwarmEnv, pairwise_distances
+from envs.engine import SwarmEnv
+from envs.kernels import sum_of_norms, sum_pairwise_distances
 
 
 class RendezvousEnv(SwarmEnv):
@@ -32,9 +33,8 @@ class RendezvousEnv(SwarmEnv):
         super().__init__(**kwargs)
 
     def _reward(self, action: np.ndarray) -> float:
-        dist = pairwise_distances(self.agent_positions, self.agent_positions)
-        pair_sum = np.triu(dist, k=1).sum()
-        return -pair_sum - self.action_penalty * np.sqrt((action**2).sum(axis=-1)).sum()
+        pair_sum = sum_pairwise_distances(self.agent_positions)
+        return -pair_sum - self.action_penalty * sum_of_norms(action)
 
 
 def parallel_env(**kwargs) -> RendezvousEnv:

@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from envs.engine import SwarmEnv, pairwise_distances, sample_spawn
+from envs.engine import SwarmEnv, sample_spawn
+from envs.kernels import resource_terms
 
 
 class ResourceCollectionEnv(SwarmEnv):
@@ -96,21 +97,15 @@ class ResourceCollectionEnv(SwarmEnv):
         self.entity_positions = np.concatenate([pools, obstacles])
         self.entity_velocities = np.zeros_like(self.entity_positions)
 
-    def collisions(self) -> int:
-        """``C``: agent-agent plus agent-obstacle pairs closer than ``collision_radius``."""
-        pairs = np.triu(pairwise_distances(self.agent_positions, self.agent_positions) < self.collision_radius, k=1)
-        hits = pairwise_distances(self.agent_positions, self.obstacle_positions) < self.collision_radius
-        return int(pairs.sum() + hits.sum())
-
-    def pool_counts(self) -> np.ndarray:
-        """``n_r``: number of agents within ``pool_radius`` of each pool."""
-        return (pairwise_distances(self.agent_positions, self.pool_positions) <= self.pool_radius).sum(axis=0)
+    def reward_terms(self) -> tuple[float, int, np.ndarray]:
+        """``(sum_i min_r d_ir, C, n_r)`` at the current state."""
+        return resource_terms(self.agent_positions, self.pool_positions, self.obstacle_positions,
+                              self.pool_radius, self.collision_radius)
 
     def _reward(self, action: np.ndarray) -> float:
-        nearest = pairwise_distances(self.agent_positions, self.pool_positions).min(axis=1).sum()
-        counts = self.pool_counts()
+        nearest, collisions, counts = self.reward_terms()
         balance = np.abs(counts - counts.mean()).sum()
-        return -nearest - self.collision_penalty * self.collisions() - self.balance_penalty * balance
+        return -nearest - self.collision_penalty * collisions - self.balance_penalty * balance
 
     def _slot_extras(self, dist: np.ndarray) -> np.ndarray:
         extras = np.zeros((*dist.shape, 1))

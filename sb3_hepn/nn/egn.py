@@ -1,0 +1,158 @@
+"""The EGN layer (SPEC, "EGN layer"; HEPN Section 3.4, reconstructed after EGNN).
+
+Batched graphs of ``M`` node slots with ``C`` vector channels in ``R^n``::
+
+    d_ij = x_i - x_j                                          (C, n) per edge
+    e_ij = [<d_ij,c , d_ij,c'> for c <= c',  a_ij]            invariant edge features
+    m_ij = phi_e(h_i, h_j, e_ij)
+    x_i <- x_i + sum_j a_ij d_ij * tanh(phi_x(m_ij)) / sum_j a_ij
+    h_i <- h_i + phi_h(h_i, sum_j a_ij m_ij / sum_j a_ij)
+
+The ``c == c'`` terms are the squared norms ``||d_ij,c||^2``; the ``c < c'`` terms the cross
+inner products. Only these invariants enter the MLPs, so the layer is O(n)-equivariant,
+translation-equivariant (``d_ij`` does not change under a translation) and
+permutation-equivariant, for any ``n``.
+
+Shapes: ``X (B, M, C, n)``, ``H (B, M, hid)``, ``A (B, M, M)`` with zero diagonal,
+``mask (B, M)`` bool. Aggregation is the ``a_ij``-weighted mean over neighbours, with the
+weights multiplied by the presence of both ends, so absent nodes and non-edges contribute
+exactly nothing. Absent nodes keep their ``X`` and ``H`` unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+
+def edge_weights(A: Tensor, mask: Tensor) -> Tensor:
+    """``w_ij = a_ij`` where both ends are present, else exactly 0.
+
+    :param A: (B, M, M) edge weights in [0, 1]
+    :param mask: (B, M) bool, present nodes
+    :return: (B, M, M)
+    """
+    both = mask[:, :, None] & mask[:, None, :]
+    return torch.where(both, A, torch.zeros((), dtype=A.dtype, device=A.device))
+
+
+def channel_pair_products(V: Tensor, pairs: Tensor) -> Tensor:
+    """Inner products ``<v_c, v_c'>`` for the channel pairs ``pairs`` (upper Gram triangle).
+
+    :param V: (..., C, n) vectors
+    :param pairs: (2, P) long, channel index pairs (``torch.triu_indices(C, C)``)
+    :return: (..., P) invariants
+    """
+    return (V[..., pairs[0], :] * V[..., pairs[1], :]).sum(-1)
+
+
+class EGNLayer(nn.Module):
+    """One EGN layer with several vector channels (EGNN's ``E_GCL`` generalised to C channels).
+
+    The first layer of ``phi_e`` is split as ``W_i h_i + W_j h_j + W_e e_ij`` and evaluated
+    with broadcast sums, so the (B, M, M, 2 hid + ...) concatenation is never built. It is
+    initialised exactly like the equivalent single Linear on the concatenation.
+
+    :param hidden_dim: size of ``h`` and of the messages
+    :param n_channels: number C of vector channels per node
+    :param edge_dim_extra: size of optional extra invariant edge features passed to forward
+    :param coord_init_gain: xavier gain of phi_x's last layer (EGNN uses 1e-3)
+    :param eps: guard of the weighted-mean denominators
+    """
+
+    def __init__(
+        self,
+        hidden_dim: int,
+        n_channels: int,
+        edge_dim_extra: int = 0,
+        coord_init_gain: float = 1e-3,
+        eps: float = 1e-8,
+    ) -> None:
+        super().__init__()
+        self.hidden_dim, self.n_channels, self.edge_dim_extra, self.eps = (
+            hidden_dim, n_channels, edge_dim_extra, eps)
+        self.register_buffer("pairs", torch.triu_indices(n_channels, n_channels), persistent=False)
+        edge_in = self.pairs.shape[1] + 1 + edge_dim_extra
+        # phi_e: Linear on [h_i, h_j, e_ij] (split into three) -> SiLU -> Linear -> SiLU
+        self.w_i = nn.Linear(hidden_dim, hidden_dim)  # carries the bias
+        self.w_j = nn.Linear(hidden_dim, hidden_dim, bias=False)
+        self.w_e = nn.Linear(edge_in, hidden_dim, bias=False)
+        self.phi_e = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU())
+        # phi_x: one scalar per channel, bounded with tanh in forward
+        self.phi_x = nn.Sequential(
+            nn.Linear(hidden_dim, hidden_dim), nn.SiLU(),
+            nn.Linear(hidden_dim, n_channels, bias=False))
+        self.phi_h = nn.Sequential(
+            nn.Linear(2 * hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim))
+        self._init_split_first_layer(2 * hidden_dim + edge_in)
+        nn.init.xavier_uniform_(self.phi_x[-1].weight, gain=coord_init_gain)
+
+    def _init_split_first_layer(self, fan_in: int) -> None:
+        # nn.Linear's default init with the fan-in of the (virtual) concatenated input
+        bound = 1.0 / math.sqrt(fan_in)
+        for p in (self.w_i.weight, self.w_i.bias, self.w_j.weight, self.w_e.weight):
+            nn.init.uniform_(p, -bound, bound)
+
+    def message(self, H: Tensor, e: Tensor) -> Tensor:
+        """``m_ij = phi_e(h_i, h_j, e_ij)``: (B, M, hid), (B, M, M, E) -> (B, M, M, hid)."""
+        return self.phi_e(self.w_i(H)[:, :, None] + self.w_j(H)[:, None, :] + self.w_e(e))
+
+    def forward(
+        self, X: Tensor, H: Tensor, A: Tensor, mask: Tensor, edge_attr: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """
+        :param X: (B, M, C, n) equivariant vectors
+        :param H: (B, M, hid) invariant scalars
+        :param A: (B, M, M) edge weights in [0, 1]
+        :param mask: (B, M) bool, present nodes
+        :param edge_attr: optional (B, M, M, edge_dim_extra) invariant edge features
+        :return: updated ``(X, H)``
+        """
+        w = edge_weights(A, mask)                                  # (B, M, M)
+        d = X[:, :, None] - X[:, None, :]                          # (B, M, M, C, n)
+        e = [channel_pair_products(d, self.pairs), w[..., None]]
+        if edge_attr is not None:
+            e.append(edge_attr)
+        m = self.message(H, torch.cat(e, -1))                      # (B, M, M, hid)
+        denom = w.sum(-1, keepdim=True).clamp_min(self.eps)        # (B, M, 1)
+        # x_i += weighted mean_j d_ij * tanh(phi_x(m_ij)), per channel
+        coef = torch.tanh(self.phi_x(m)) * w[..., None]            # (B, M, M, C)
+        X = X + (coef[..., None] * d).sum(2) / denom[..., None]
+        # h_i += phi_h(h_i, weighted mean_j m_ij); absent nodes keep h
+        m_agg = torch.einsum("bij,bijh->bih", w, m) / denom       # (B, M, hid)
+        H = torch.where(mask[..., None], H + self.phi_h(torch.cat([H, m_agg], -1)), H)
+        return X, H
+
+
+class EGN(nn.Module):
+    """A stack of :class:`EGNLayer` (the low-level or the high-level EGN of HEPN).
+
+    :param hidden_dim: size of ``h``
+    :param n_layers: number of layers L
+    :param n_channels: number C of vector channels
+    :param edge_dim_extra: size of optional extra invariant edge features
+    :param coord_init_gain: xavier gain of every phi_x's last layer
+    """
+
+    def __init__(
+        self,
+        hidden_dim: int,
+        n_layers: int,
+        n_channels: int,
+        edge_dim_extra: int = 0,
+        coord_init_gain: float = 1e-3,
+    ) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(
+            EGNLayer(hidden_dim, n_channels, edge_dim_extra, coord_init_gain)
+            for _ in range(n_layers))
+
+    def forward(
+        self, X: Tensor, H: Tensor, A: Tensor, mask: Tensor, edge_attr: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Shapes as in :meth:`EGNLayer.forward`; returns ``(X^(L), H^(L))``."""
+        for layer in self.layers:
+            X, H = layer(X, H, A, mask, edge_attr)
+        return X, H

@@ -1,0 +1,195 @@
+"""HEPN: EGN -> ECM -> high-level EGN -> ERM -> action module (SPEC Sections 4.1 to 4.3).
+
+::
+
+    h^(0)        = Linear(LayerNorm(H))                 feature normalisation on scalars only
+    X^(L), H^(L) = EGN_low(X^(0), h^(0), A)
+    P, G_high    = ECM(X^(L), H^(L), A)
+    G_high^(L)   = EGN_high(G_high)                     own parameters
+    X_map, H_map = ERM(P, G_high^(L))
+    H_out        = phi_o(Gram[Xhat, Xhat_map], H^(L), H_map)          Eq. 16
+    a            = sum_c (X_map,c - X_c^(0)) H_out,c                   Eq. 17 (actor)
+    V            = phi_V(H_out)                                        critic
+    Q            = phi_Q(H_out, ||a||_2)                               off-policy critic
+
+with ``Xhat = X^(L) - X^(0)`` and ``Xhat_map = X_map - X^(0)``. The heads are read at node 0
+(the ego). Absent nodes' ``X`` and ``H`` are replaced by 0 on entry, so whatever they hold
+has exactly no influence.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from sb3_hepn.nn.egn import EGN, channel_pair_products, edge_weights
+from sb3_hepn.nn.hierarchy import EquivariantClusterModule, partition_loss, remap
+
+OUTPUTS = ("action", "value", "q")
+
+
+class ActionModule(nn.Module):
+    """Eq. 16: ``H_out_i = phi_o(Gram[Xhat_i, Xhat_map_i], H_i^(L), H_map_i)``.
+
+    The full upper Gram triangle of the 2C vectors ``[Xhat_i, Xhat_map_i]`` is used (SPEC
+    allows it in place of the two norms; still O(n)-invariant, and translation-invariant
+    because both are differences of position channels).
+
+    :param hidden_dim: size of ``H^(L)`` and ``H_map``
+    :param n_channels: C
+    :param out_dim: C for the actor (one scalar per channel, Eq. 17), hidden_dim for a critic
+    :param out_act: end with SiLU (critic features) or not (actor coefficients)
+    """
+
+    def __init__(self, hidden_dim: int, n_channels: int, out_dim: int,
+                 out_act: bool = False) -> None:
+        super().__init__()
+        self.register_buffer("pairs", torch.triu_indices(2 * n_channels, 2 * n_channels),
+                             persistent=False)
+        layers: list[nn.Module] = [
+            nn.Linear(self.pairs.shape[1] + 2 * hidden_dim, hidden_dim), nn.SiLU(),
+            nn.Linear(hidden_dim, out_dim)]
+        if out_act:
+            layers.append(nn.SiLU())
+        self.phi_o = nn.Sequential(*layers)
+
+    def forward(self, Xhat: Tensor, Xhat_map: Tensor, H: Tensor, H_map: Tensor) -> Tensor:
+        """``(..., C, n), (..., C, n), (..., hid), (..., hid) -> (..., out_dim)``."""
+        gram = channel_pair_products(torch.cat([Xhat, Xhat_map], -2), self.pairs)
+        return self.phi_o(torch.cat([gram, H, H_map], -1))
+
+
+def equivariant_action(Xhat_map: Tensor, H_out: Tensor) -> Tensor:
+    """Eq. 17: ``a_i = sum_c (X_map_i,c - X_i,c^(0)) H_out_i,c``: (..., C, n), (..., C) -> (..., n)."""
+    return (Xhat_map * H_out[..., None]).sum(-2)
+
+
+class QHead(nn.Module):
+    """Supplement Eq. 2: ``Q = phi_Q(H_out, ||a||_2)``; O(n)-invariant.
+
+    :param hidden_dim: size of ``H_out``
+    """
+
+    def __init__(self, hidden_dim: int) -> None:
+        super().__init__()
+        self.phi_q = nn.Sequential(
+            nn.Linear(hidden_dim + 1, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, 1))
+
+    def forward(self, H_out: Tensor, action: Tensor) -> Tensor:
+        """``(B, hid), (B, n) -> (B, 1)``."""
+        norm = torch.linalg.vector_norm(action, dim=-1, keepdim=True)
+        return self.phi_q(torch.cat([H_out, norm], -1))
+
+
+class HEPNOutput(NamedTuple):
+    """What :meth:`HEPN.forward` returns (heads read at node 0, the ego)."""
+
+    action: Tensor | None            # (B, n) actor mean (out="action")
+    value: Tensor | None             # (B, 1) V (out="value") or Q (out="q")
+    h_out: Tensor                    # (B, out_dim) Eq. 16 features at the ego
+    P: Tensor                        # (B, M, K) soft assignment
+    partition_loss: Tensor           # () mean over the batch
+    partition_loss_per_graph: Tensor  # (B,)
+    node_action: Tensor | None       # (B, M, n) every node's action if requested (actor)
+
+
+class HEPN(nn.Module):
+    """Hierarchical Equivariant Policy Network over batched graphs.
+
+    :param node_in_dim: F, size of the invariant input scalars ``H``
+    :param hidden_dim: hidden size (128 in the paper)
+    :param n_channels: C, vector channels of ``X`` (position, velocity); channel 0 must be
+        the position (used by the partition loss)
+    :param n_layers: layers of the low-level EGN
+    :param n_high_layers: layers of the high-level EGN
+    :param n_clusters: K
+    :param pooling: ``"mean"`` (translation-equivariant) or ``"sum"`` (O(n) only)
+    :param out: ``"action"`` (Eq. 17), ``"value"`` (phi_V) or ``"q"`` (phi_Q)
+    :param sigma: length scale of the partition loss affinity
+    :param beta: weight of L_orth in the partition loss
+    :param coord_init_gain: xavier gain of the phi_x last layers
+    """
+
+    def __init__(
+        self,
+        node_in_dim: int,
+        hidden_dim: int = 128,
+        n_channels: int = 2,
+        n_layers: int = 2,
+        n_high_layers: int = 1,
+        n_clusters: int = 4,
+        pooling: str = "mean",
+        out: str = "action",
+        sigma: float = 1.0,
+        beta: float = 1.0,
+        coord_init_gain: float = 1e-3,
+    ) -> None:
+        super().__init__()
+        if out not in OUTPUTS:
+            raise ValueError(f"out must be one of {OUTPUTS}, got {out!r}")
+        self.out, self.sigma, self.beta = out, sigma, beta
+        self.norm = nn.LayerNorm(node_in_dim)
+        self.embed = nn.Linear(node_in_dim, hidden_dim)
+        self.egn_low = EGN(hidden_dim, n_layers, n_channels, coord_init_gain=coord_init_gain)
+        self.ecm = EquivariantClusterModule(hidden_dim, n_clusters, pooling)
+        self.egn_high = EGN(hidden_dim, n_high_layers, n_channels,
+                            coord_init_gain=coord_init_gain)
+        if out == "action":
+            self.action_module = ActionModule(hidden_dim, n_channels, n_channels)
+        else:
+            self.action_module = ActionModule(hidden_dim, n_channels, hidden_dim, out_act=True)
+        self.phi_v = nn.Linear(hidden_dim, 1) if out == "value" else None
+        self.q_head = QHead(hidden_dim) if out == "q" else None
+
+    def forward(
+        self,
+        X: Tensor,
+        H: Tensor,
+        A: Tensor,
+        mask: Tensor,
+        action: Tensor | None = None,
+        all_nodes: bool = False,
+    ) -> HEPNOutput:
+        """
+        :param X: (B, M, C, n) vectors, node 0 the ego
+        :param H: (B, M, F) invariant scalars
+        :param A: (B, M, M) edge weights in [0, 1], zero diagonal
+        :param mask: (B, M) bool, present nodes
+        :param action: (B, n) action for ``out="q"``
+        :param all_nodes: also return every node's action (actor)
+        """
+        zero = torch.zeros((), dtype=X.dtype, device=X.device)
+        X0 = torch.where(mask[..., None, None], X, zero)
+        H0 = torch.where(mask[..., None], H, zero)
+        A = edge_weights(A, mask)
+        XL, HL = self.egn_low(X0, self.embed(self.norm(H0)), A, mask)
+        g = self.ecm(XL, HL, A, mask)
+        ones = torch.ones(g.P.shape[0], g.P.shape[2], dtype=torch.bool, device=X.device)
+        Xh, Hh = self.egn_high(g.X_high, g.H_high, g.A_high, ones)
+        X_map, H_map = remap(g.P, Xh, Hh)
+        Xhat, Xhat_map = XL - X0, X_map - X0
+        part = partition_loss(g.P, X0[:, :, 0], A, mask, self.sigma, self.beta, "none")
+        # heads at the ego only, unless every node's action is asked for
+        sl = slice(None) if all_nodes and self.out == "action" else slice(0, 1)
+        H_out = self.action_module(Xhat[:, sl], Xhat_map[:, sl], HL[:, sl], H_map[:, sl])
+        act = value = node_action = None
+        if self.out == "action":
+            node_action = equivariant_action(Xhat_map[:, sl], H_out)
+            act = node_action[:, 0]
+            if not all_nodes:
+                node_action = None
+        elif self.out == "value":
+            value = self.phi_v(H_out[:, 0])
+        else:
+            if action is None:
+                raise ValueError("out='q' needs the action")
+            value = self.q_head(H_out[:, 0], action)
+        return HEPNOutput(act, value, H_out[:, 0], g.P, part.mean(), part, node_action)
+
+    def q_value(self, h_out: Tensor, action: Tensor) -> Tensor:
+        """``Q = phi_Q(H_out, ||a||_2)`` from a forward pass's ``h_out`` (out="q")."""
+        if self.q_head is None:
+            raise ValueError("q_value needs out='q'")
+        return self.q_head(h_out, action)
