@@ -1,0 +1,342 @@
+"""The three swarm tasks: PettingZoo API, rewards, observations, symmetry and bad input."""
+
+import importlib
+
+import numpy as np
+import pytest
+from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
+
+from envs import NODE_TYPES, make_parallel_env
+from tests.conftest import TASK_MODULES, random_orthogonal
+
+CONFIGS = [
+    ("rendezvous", dict(n_agents=4)),
+    ("rendezvous", dict(n_agents=1)),
+    ("rendezvous", dict(n_agents=6, visual_range=0.5, spawn="half_plane", spawn_angle=1.0, v_max=(1.0, 0.5))),
+    ("pursuit", dict(n_agents=3)),
+    ("pursuit", dict(n_agents=5, prey_policy="random", visual_range=0.7, prey_visual_range=1.0)),
+    ("pursuit", dict(n_agents=2, prey_policy="static", terminate_on_capture=False)),
+    ("resource_collection", dict(n_agents=4)),
+    ("resource_collection", dict(n_agents=3, n_pools=3, n_obstacles=0, visual_range=0.6, pool_visual_range=1.0)),
+]
+
+
+def _strip_api_probe(env):
+    """PettingZoo's API test calls ``reset(options={"options": 1})`` to check that ``options``
+    is accepted; our envs reject unknown option keys by design, so drop that one probe."""
+    original = env.reset
+
+    def reset(seed=None, options=None):
+        return original(seed=seed, options=None if options == {"options": 1} else options)
+
+    env.reset = reset
+    return env
+
+
+@pytest.mark.parametrize("task,kwargs", CONFIGS)
+def test_parallel_api(task, kwargs):
+    parallel_api_test(_strip_api_probe(make_parallel_env(task, **kwargs)), num_cycles=250)
+
+
+@pytest.mark.parametrize("task,kwargs", CONFIGS[::2])
+def test_parallel_seed(task, kwargs):
+    parallel_seed_test(lambda: make_parallel_env(task, **kwargs), num_cycles=100)
+
+
+@pytest.mark.parametrize("task", TASK_MODULES)
+def test_aec_api(task):
+    env = importlib.import_module(f"envs.{task}_v0").env(n_agents=3, max_cycles=30)
+    original = env.reset
+    env.reset = lambda seed=None, options=None: original(seed=seed, options=None if options == {"options": 1} else options)
+    api_test(env, num_cycles=40)
+
+
+# ---------------------------------------------------------------------- reference formulas
+def _random_start(env, rng, spread=1.5):
+    n = env.n_agents
+    options = {
+        "agent_positions": rng.uniform(-spread, spread, (n, 2)),
+        "agent_velocities": rng.uniform(-1, 1, (n, 2)),
+    }
+    if "prey_position" in env.option_keys:
+        options["prey_position"] = rng.uniform(-spread, spread, 2)
+        options["prey_velocity"] = rng.uniform(-1, 1, 2)
+    if "pool_positions" in env.option_keys:
+        options["pool_positions"] = rng.uniform(-spread, spread, (env.n_pools, 2))
+        options["obstacle_positions"] = rng.uniform(-spread, spread, (env.n_obstacles, 2))
+    return options
+
+
+def _reference_reward(env, action):
+    x = env.agent_positions
+    n = len(x)
+    if env.metadata["name"] == "rendezvous_v0":
+        pair = sum(np.linalg.norm(x[i] - x[j]) for i in range(n) for j in range(i + 1, n))
+        return -pair - env.action_penalty * sum(np.linalg.norm(a) for a in action)
+    if env.metadata["name"] == "pursuit_v0":
+        return -min(np.linalg.norm(xi - env.prey_position) for xi in x)
+    pools, obstacles = env.pool_positions, env.obstacle_positions
+    nearest = sum(min(np.linalg.norm(xi - p) for p in pools) for xi in x)
+    collisions = sum(np.linalg.norm(x[i] - x[j]) < env.collision_radius for i in range(n) for j in range(i + 1, n))
+    collisions += sum(np.linalg.norm(xi - o) < env.collision_radius for xi in x for o in obstacles)
+    counts = np.array([sum(np.linalg.norm(xi - p) <= env.pool_radius for xi in x) for p in pools], dtype=float)
+    balance = np.abs(counts - counts.mean()).sum()
+    return -nearest - env.collision_penalty * collisions - env.balance_penalty * balance
+
+
+@pytest.mark.parametrize("task", TASK_MODULES)
+def test_reward_formula_on_random_configurations(task, rng):
+    kwargs = {"resource_collection": dict(n_pools=3, n_obstacles=3, pool_radius=0.6, collision_radius=0.5)}.get(task, {})
+    env = make_parallel_env(task, n_agents=5, **kwargs)
+    seen = set()
+    for trial in range(30):
+        env.reset(seed=trial, options=_random_start(env, rng, spread=1.0 if task != "rendezvous" else 2.0))
+        action = rng.uniform(-1.5, 1.5, (5, 2))  # partly outside the box: the clipped action counts
+        _, rewards, *_ = env.step(dict(zip(env.agents, action)))
+        expected = _reference_reward(env, np.clip(action, -env.v_max, env.v_max))
+        assert all(np.isclose(r, expected, rtol=1e-10, atol=1e-10) for r in rewards.values())
+        if task == "resource_collection":
+            _, collisions, counts = env.reward_terms()
+            seen.add((collisions > 0, counts.std() > 0))
+    if task == "resource_collection":  # the random configurations exercised every term
+        assert (True, True) in seen
+
+
+def test_dynamics_clip_and_heading(rng):
+    env = make_parallel_env("rendezvous", n_agents=3, dt=0.2, v_max=(1.0, 0.5))
+    env.reset(seed=0, options={"agent_velocities": [[0.0, 1.0], [1.0, 0.0], [0.0, -1.0]]})
+    x0, h0 = env.agent_positions.copy(), env.agent_headings.copy()
+    action = np.array([[3.0, -3.0], [0.0, 0.0], [0.2, 0.1]])
+    env.step(dict(zip(env.agents, action)))
+    applied = np.array([[1.0, -0.5], [0.0, 0.0], [0.2, 0.1]])
+    np.testing.assert_allclose(env.agent_positions, x0 + 0.2 * applied)
+    np.testing.assert_allclose(env.agent_velocities, applied)
+    np.testing.assert_allclose(env.agent_headings[0], applied[0] / np.linalg.norm(applied[0]))
+    np.testing.assert_allclose(env.agent_headings[1], h0[1])  # stopped: keeps the last heading
+
+
+def test_prey_flees_from_near_pursuers(rng):
+    env = make_parallel_env("pursuit", n_agents=3, prey_sense_range=1.0, prey_speed=0.5, dt=0.1)
+    for trial in range(10):
+        env.reset(seed=trial, options={"agent_positions": rng.uniform(-1, 1, (3, 2)), "prey_position": rng.uniform(-1, 1, 2)})
+        prey0 = env.prey_position.copy()
+        env.step(dict.fromkeys(env.agents, np.zeros(2)))
+        away = prey0 - env.agent_positions
+        d2 = (away**2).sum(1)
+        push = (away[d2 < 1.0] / d2[d2 < 1.0, None]).sum(0)
+        expected = 0.5 * push / np.linalg.norm(push) if np.linalg.norm(push) > 0 else np.zeros(2)
+        np.testing.assert_allclose(env.prey_velocity, expected, atol=1e-12)
+        np.testing.assert_allclose(env.prey_position, prey0 + 0.1 * expected, atol=1e-12)
+
+
+def test_capture_terminates_and_ends_episode():
+    env = make_parallel_env("pursuit", n_agents=2, capture_radius=0.2, prey_policy="static")
+    env.reset(seed=0, options={"agent_positions": [[0.0, 0.0], [3.0, 3.0]], "prey_position": [0.25, 0.0]})
+    _, rewards, terms, truncs, _ = env.step({"agent_0": np.array([1.0, 0.0]), "agent_1": np.zeros(2)})
+    assert all(terms.values()) and not any(truncs.values())
+    assert rewards["agent_0"] == pytest.approx(-0.15)
+    assert env.agents == []
+
+
+def test_truncation_at_max_cycles():
+    env = make_parallel_env("rendezvous", n_agents=2)
+    env.reset(seed=0)
+    for t in range(1, 201):
+        _, _, terms, truncs, _ = env.step(dict.fromkeys(env.agents, np.zeros(2)))
+        assert not any(terms.values())
+        assert all(truncs.values()) == (t == 200)
+    assert env.agents == []
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({"agent_0": np.zeros(2), "agent_1": np.zeros(2)})
+
+
+# ---------------------------------------------------------------------- observations
+def _reference_slots(env, i, global_view=False):
+    """Agent ``i``'s slots recomputed one by one from the exposed state."""
+    layout = env.observation_layout
+    f = layout.offsets()
+    nodes = [("agent", env.agent_positions[j], env.agent_velocities[j]) for j in range(env.n_agents) if j != i]
+    nodes += list(zip(env.entity_types, env.entity_positions, env.entity_velocities))
+    ranges = {"agent": env.visual_range, "obstacle": env.visual_range,
+              "prey": getattr(env, "prey_visual_range", None), "pool": getattr(env, "pool_visual_range", None)}
+    h = env.agent_headings[i]
+    x = env.agent_positions[i]
+    pool_d = [np.linalg.norm(p - x) for t, p, _ in nodes if t == "pool"]
+    slots = np.zeros((layout.n_slots, layout.slot_dim))
+    for k, (node_type, p, v) in enumerate(nodes):
+        rel = p - x
+        d = np.linalg.norm(rel)
+        if not global_view and d > ranges[node_type]:
+            continue
+        theta = np.arctan2(rel[1], rel[0]) - np.arctan2(h[1], h[0])
+        slots[k, f["present"]] = 1
+        slots[k, f["type"].start + NODE_TYPES.index(node_type)] = 1
+        slots[k, f["rel_pos"]], slots[k, f["vel"]] = rel, v
+        slots[k, f["dist"]], slots[k, f["cos"]], slots[k, f["sin"]] = d, np.cos(theta), np.sin(theta)
+        if node_type == "pool":
+            slots[k, f["extra"]] = float(np.isclose(d, min(pool_d)))
+    return slots
+
+
+@pytest.mark.parametrize("task", TASK_MODULES)
+@pytest.mark.parametrize("global_view", [False, True])
+def test_observation_matches_reference(task, global_view, rng):
+    env = make_parallel_env(task, n_agents=5, visual_range=1.2, **({"pool_visual_range": 1.5} if task == "resource_collection" else {}))
+    env.reset(seed=1, options=_random_start(env, rng))
+    env.step(dict(zip(env.agents, rng.uniform(-1, 1, (5, 2)))))
+    rows = env.global_observations() if global_view else np.stack(list(env.step(dict(zip(env.agents, rng.uniform(-1, 1, (5, 2)))))[0].values()))
+    n_present = 0
+    for i in range(5):
+        ego, slots = env.observation_layout.split(rows[i])
+        np.testing.assert_allclose(ego, np.r_[env.agent_positions[i], env.agent_velocities[i]], atol=1e-6)
+        expected = _reference_slots(env, i, global_view)
+        np.testing.assert_allclose(slots, expected, atol=1e-5)
+        n_present += expected[:, 0].sum()
+    total = 5 * env.observation_layout.n_slots
+    assert (n_present == total) if global_view else (0 < n_present < total)
+
+
+def test_agent_outside_visual_range_does_not_change_observation(rng):
+    env = make_parallel_env("rendezvous", n_agents=4, visual_range=1.0)
+    start = {"agent_positions": np.array([[0.0, 0.0], [0.5, 0.0], [5.0, 5.0], [0.0, -0.4]]),
+             "agent_headings": np.array([[1.0, 0.0]] * 4)}
+    obs, _ = env.reset(seed=0, options=start)
+    moved = dict(start, agent_positions=start["agent_positions"] + np.array([[0, 0], [0, 0], [-1.5, 2.0], [0, 0]]))
+    obs_moved, _ = env.reset(seed=0, options=moved)
+    np.testing.assert_array_equal(obs["agent_0"][2:], obs_moved["agent_0"][2:])
+    assert not np.array_equal(obs["agent_2"], obs_moved["agent_2"])
+
+
+# ---------------------------------------------------------------------- symmetry
+@pytest.mark.parametrize("task", TASK_MODULES)
+@pytest.mark.parametrize("reflect", [False, True])
+def test_rotating_a_configuration_rotates_the_next_step(task, reflect, rng):
+    kwargs = {"resource_collection": dict(pool_radius=0.5, collision_radius=0.4)}.get(task, {})
+    env = make_parallel_env(task, n_agents=5, v_max=(1.0, 0.8), **kwargs)
+    entity_keys = [k for k in env.option_keys]
+    f = env.observation_layout.offsets()
+    for trial in range(5):
+        q, t = random_orthogonal(rng, reflect), rng.normal(size=2)
+        start = _random_start(env, rng)
+        start["agent_headings"] = rng.normal(size=(5, 2))
+        # actions inside the disc of radius min(v_max), where clipping is O(2)-symmetric
+        action = rng.normal(size=(5, 2))
+        action *= 0.79 * rng.random((5, 1)) / np.linalg.norm(action, axis=1, keepdims=True)
+        moved = {k: (np.asarray(v) @ q.T + (t if "position" in k else 0.0)) for k, v in start.items()}
+        results = []
+        for options, act in ((start, action), (moved, action @ q.T)):
+            env.reset(seed=trial, options={k: options[k] for k in ["agent_positions", "agent_velocities", "agent_headings", *entity_keys]})
+            obs, rewards, *_ = env.step(dict(zip(env.agents, act)))
+            results.append((env.agent_positions.copy(), env.entity_positions.copy(), rewards["agent_0"], np.stack(list(obs.values()))))
+        (x0, e0, r0, o0), (x1, e1, r1, o1) = results
+        np.testing.assert_allclose(x1, x0 @ q.T + t, atol=1e-9)
+        np.testing.assert_allclose(e1, e0 @ q.T + t, atol=1e-9)
+        assert r1 == pytest.approx(r0, rel=1e-9, abs=1e-9)
+        _, s0 = env.observation_layout.split(o0)
+        _, s1 = env.observation_layout.split(o1)
+        for name, sign in (("present", 1), ("dist", 1), ("cos", 1), ("sin", -1 if reflect else 1), ("extra", 1)):
+            np.testing.assert_allclose(s1[..., f[name]], sign * s0[..., f[name]], atol=1e-5)
+        np.testing.assert_allclose(s1[..., f["rel_pos"]], s0[..., f["rel_pos"]] @ q.T, atol=1e-5)
+
+
+# ---------------------------------------------------------------------- rendering
+@pytest.mark.parametrize("task", TASK_MODULES)
+def test_rgb_array_frame_shows_the_bodies(task):
+    env = make_parallel_env(task, n_agents=3, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (400, 400, 3) and frame.dtype == np.uint8
+    agent_pixels = np.all(frame == (40, 90, 200), axis=-1).sum()
+    assert agent_pixels > 3 * 40  # three discs of radius 5
+    if task == "pursuit":
+        assert np.all(frame == (215, 40, 40), axis=-1).any()
+    if task == "resource_collection":
+        assert np.all(frame == (120, 200, 120), axis=-1).any()
+    assert make_parallel_env(task, n_agents=3).render() is None
+
+
+def test_human_render_runs_headless():
+    env = make_parallel_env("rendezvous", n_agents=2, render_mode="human")
+    env.reset(seed=0)
+    env.step(dict.fromkeys(env.agents, np.ones(2)))
+    assert env.render() is None
+    env.close()
+
+
+# ---------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "task,kwargs,name",
+    [
+        ("rendezvous", dict(n_agents=0), "n_agents"),
+        ("rendezvous", dict(n_agents=2.5), "n_agents"),
+        ("rendezvous", dict(dt=-0.1), "dt"),
+        ("rendezvous", dict(dt=0), "dt"),
+        ("rendezvous", dict(max_cycles=0), "max_cycles"),
+        ("rendezvous", dict(v_max=(1.0, -1.0)), "v_max"),
+        ("rendezvous", dict(v_max=(1.0, 1.0, 1.0)), "v_max"),
+        ("rendezvous", dict(visual_range=0), "visual_range"),
+        ("rendezvous", dict(spawn="ring"), "spawn"),
+        ("rendezvous", dict(render_mode="ascii"), "render_mode"),
+        ("rendezvous", dict(action_penalty=-1), "action_penalty"),
+        ("pursuit", dict(prey_policy="teleport"), "prey_policy"),
+        ("pursuit", dict(prey_speed=-1.0), "prey_speed"),
+        ("pursuit", dict(capture_radius=0), "capture_radius"),
+        ("resource_collection", dict(n_pools=0), "n_pools"),
+        ("resource_collection", dict(n_obstacles=-1), "n_obstacles"),
+        ("resource_collection", dict(pool_radius=-0.2), "pool_radius"),
+        ("resource_collection", dict(balance_penalty=float("nan")), "balance_penalty"),
+    ],
+)
+def test_bad_constructor_arguments_name_the_argument(task, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        make_parallel_env(task, **kwargs)
+
+
+@pytest.mark.parametrize(
+    "options,name",
+    [
+        ({"agent_positions": np.zeros((2, 2))}, "agent_positions"),
+        ({"agent_velocities": np.zeros(3)}, "agent_velocities"),
+        ({"agent_positions": np.full((3, 2), np.nan)}, "agent_positions"),
+        ({"agent_headings": np.zeros((3, 2))}, "agent_headings"),
+        ({"prey_position": np.zeros(2)}, "unknown keys"),
+        ({"teleport": 1}, "unknown keys"),
+    ],
+)
+def test_bad_reset_options(options, name):
+    with pytest.raises(ValueError, match=name):
+        make_parallel_env("rendezvous", n_agents=3).reset(seed=0, options=options)
+
+
+def test_bad_task_options():
+    env = make_parallel_env("resource_collection", n_agents=2, n_pools=2, n_obstacles=1)
+    with pytest.raises(ValueError, match="pool_positions"):
+        env.reset(options={"pool_positions": np.zeros((3, 2))})
+    with pytest.raises(ValueError, match="prey_position"):
+        make_parallel_env("pursuit", n_agents=2).reset(options={"prey_position": [1.0, 2.0, 3.0]})
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_actions_are_rejected(bad):
+    env = make_parallel_env("rendezvous", n_agents=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="agent_1"):
+        env.step({"agent_0": np.zeros(2), "agent_1": np.array([0.0, bad])})
+
+
+def test_malformed_actions_are_rejected():
+    env = make_parallel_env("rendezvous", n_agents=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="missing an action for \\['agent_1'\\]"):
+        env.step({"agent_0": np.zeros(2)})
+    with pytest.raises(ValueError, match="shape"):
+        env.step({"agent_0": np.zeros(3), "agent_1": np.zeros(3)})
+
+
+def test_start_distributions(rng):
+    env = make_parallel_env("rendezvous", n_agents=200, spawn="half_plane", spawn_angle=np.pi / 2, spawn_radius=2.0)
+    env.reset(seed=0)
+    assert (env.agent_positions[:, 1] >= 0).all() and (np.linalg.norm(env.agent_positions, axis=1) <= 2.0).all()
+    env = make_parallel_env("rendezvous", n_agents=200)
+    env.reset(seed=0)
+    assert (env.agent_positions[:, 1] < 0).any() and (env.agent_positions[:, 1] > 0).any()
