@@ -124,6 +124,8 @@ class SwarmEnv(ParallelEnv):
         self.entity_positions = np.zeros((len(self.entity_types), 2))
         self.entity_velocities = np.zeros((len(self.entity_types), 2))
         self.timestep = 0
+        #: the latest observations as one ``(N, layout.size)`` array, row ``i`` for agent ``i``
+        self.observation_rows = np.zeros((self.n_agents, self.observation_layout.size), np.float32)
 
     # ------------------------------------------------------------------ tables
     def _build_index_tables(self) -> None:
@@ -182,8 +184,8 @@ class SwarmEnv(ParallelEnv):
         self._spawn_entities(options)
         self.timestep = 0
         self.agents = list(self.possible_agents)
-        obs = self._observations()
-        return {a: obs[i] for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+        self.observation_rows = obs = self._observations()
+        return dict(zip(self.agents, obs)), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, np.ndarray]):
         if not self.agents:
@@ -197,7 +199,7 @@ class SwarmEnv(ParallelEnv):
         reward = float(self._reward(action))
         terminated = bool(self._terminated())
         truncated = self.timestep >= self.max_cycles and not terminated
-        obs = self._observations()
+        self.observation_rows = obs = self._observations()
         agents = self.agents
         observations = dict(zip(agents, obs))
         rewards = dict.fromkeys(agents, reward)

@@ -31,8 +31,17 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
             if not hasattr(base, required):
                 raise ValueError(f"env: {type(base).__name__} has no {required!r}; expected a swarm env")
         self.layout = ObservationLayout(actor=base.observation_layout, critic=base.global_layout)
+        self.possible_agents = env.possible_agents
         space = spaces.Box(-np.inf, np.inf, (self.layout.size,), np.float32)
         self._observation_spaces = {agent: space for agent in env.possible_agents}
+
+    @property
+    def agents(self) -> list[str]:
+        return self.env.agents
+
+    @agents.setter
+    def agents(self, value: list[str]) -> None:
+        self.env.agents = value
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._observation_spaces[agent]
@@ -40,7 +49,8 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
     def _with_global(self, local: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if not local:
             return local
-        rows = np.concatenate([np.stack(list(local.values())), self.env.unwrapped.global_observations()], axis=1)
+        base = self.env.unwrapped
+        rows = np.concatenate([base.observation_rows, base.global_observations()], axis=1)
         return dict(zip(local.keys(), rows))
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):

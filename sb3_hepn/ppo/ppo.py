@@ -1,0 +1,425 @@
+"""HEPNPPO: SB3's PPO turned into MAPPO (supplement Table 1) for parameter-sharing agents."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import FloatSchedule, LinearSchedule, explained_variance, update_learning_rate
+from stable_baselines3.ppo import PPO
+from torch.nn import functional as F
+
+from sb3_hepn.policies import MAPPOPolicy
+from sb3_hepn.ppo.policies import POLICY_ALIASES
+
+SelfHEPNPPO = TypeVar("SelfHEPNPPO", bound="HEPNPPO")
+
+
+class HEPNPPO(PPO):
+    """MAPPO with parameter sharing: PPO with separate actor and critic optimizers,
+    value normalisation, a clipped Huber value loss and an auxiliary (partition) loss.
+
+    Every row of the ``VecEnv`` is one agent (``n_envs`` = copies x agents, see
+    :func:`sb3_hepn.make_vec_env`); all agents share the policy, which must be a
+    :class:`~sb3_hepn.policies.MAPPOPolicy` and needs ``policy_kwargs=dict(layout=venv.layout)``.
+
+    Supplement Table 1 (the HARL/MAPPO settings) and where each one lives here:
+
+    =============================  ==========================================================
+    Table 1                        HEPNPPO
+    =============================  ==========================================================
+    episode length 200             ``n_steps=200`` (MAPPO's rollout length per update);
+                                   the env's ``max_cycles=200``
+    use valuenorm True             ``policy_kwargs["use_value_norm"]=True`` (policy default):
+                                   :class:`~sb3_hepn.value_norm.ValueNorm`, updated with
+                                   the rollout's returns once per :meth:`train`
+    use linear lr decay True       ``learning_rate`` and ``critic_learning_rate`` default
+                                   to ``LinearSchedule(5e-4, 0.0, 1.0)``
+    use proper time limits True    bootstrapping at truncation: SB3's rollout collection
+                                   with ``TimeLimit.truncated`` set by the VecEnv
+    use feature normalization      LayerNorm on the network inputs (the policy's job:
+                                   ``MAPPOMlpPolicy(feature_norm=True)``; HEPN on the
+                                   invariant inputs only)
+    hidden size 128                the policy's default width (``net_arch=[128, 128]``)
+    actor learning rate 5e-4       ``learning_rate``
+    critic learning rate 5e-4      ``critic_learning_rate`` (own optimizer)
+    optimizer epsilon 1e-8         the policy's default Adam ``eps=1e-8``
+    weight decay 0                 the policy's default Adam ``weight_decay=0``
+    ppo epoch 5, critic epoch 5    ``n_epochs=5`` (shared by actor and critic)
+    actor/critic num mini batch 1  ``batch_size=None``: one minibatch, the whole rollout
+                                   (``gradient_chunk_size`` bounds memory)
+    clip param 0.2                 ``clip_range=0.2``
+    use clipped value loss True    ``clip_range_vf=0.2``, in normalised value units, with
+                                   MAPPO's ``max(unclipped, clipped)`` loss
+    entropy coefficient 0.01       ``ent_coef=0.01``
+    value loss coefficient 1       ``vf_coef=1.0``
+    gamma 0.99                     ``gamma=0.99``
+    use huber loss, delta 10.0     ``huber_delta=10.0`` (``None``: ``0.5 * error ** 2``)
+    use gae, gae lambda 0.95       ``gae_lambda=0.95`` (SB3 always uses GAE)
+    =============================  ==========================================================
+
+    Not in Table 1: ``max_grad_norm=10.0`` and ``critic_max_grad_norm=10.0`` (HARL's
+    value), each clipping its own network's gradients; SB3's global 0.5 clip over both
+    networks stopped the actor from learning in a prototype. Advantages are normalised
+    over each minibatch (over the whole rollout with one minibatch, as in MAPPO).
+
+    Loss per minibatch::
+
+        policy_loss + ent_coef * entropy_loss + vf_coef * value_loss
+        + partition_coef * policy.auxiliary_loss()
+
+    Actor and critic share no parameters, so one backward pass gives both networks their
+    MAPPO gradients; each optimizer then steps once per minibatch.
+
+    Differences from the MAPPO reference: ValueNorm is updated once per :meth:`train`
+    (MAPPO updates it in every minibatch of every epoch), and the rollout's old values are
+    stored de-normalised (for GAE) and re-normalised with the updated statistics before
+    value clipping.
+
+    :param policy: the policy (``"MlpPolicy"``, ``"HEPNPolicy"`` once registered, or a
+        :class:`~sb3_hepn.policies.MAPPOPolicy` subclass)
+    :param env: the environment (a VecEnv of agents, e.g. from :func:`sb3_hepn.make_vec_env`)
+    :param learning_rate: learning rate of the actor, a float or an SB3 schedule of the
+        progress remaining (1 -> 0)
+    :param critic_learning_rate: learning rate of the critic, a float or an SB3 schedule
+    :param n_steps: steps per env row (agent) in each rollout
+    :param batch_size: minibatch size; ``None``: the whole rollout in one minibatch
+    :param n_epochs: epochs over the rollout per update
+    :param gamma: discount factor
+    :param gae_lambda: GAE lambda
+    :param clip_range: PPO clipping parameter (float or schedule)
+    :param clip_range_vf: value clipping parameter in normalised units (float, schedule
+        or ``None`` for no value clipping)
+    :param normalize_advantage: normalise the advantages over each minibatch
+    :param ent_coef: entropy coefficient
+    :param vf_coef: value loss coefficient
+    :param max_grad_norm: gradient clipping of the actor (and ``log_std``); ``None``: none
+    :param critic_max_grad_norm: gradient clipping of the critic; ``None``: none
+    :param huber_delta: delta of the Huber value loss; ``None``: squared error ``0.5 e**2``
+    :param partition_coef: weight of ``policy.auxiliary_loss()`` (HEPN's partition loss)
+    :param gradient_chunk_size: if set, evaluate each minibatch in chunks of at most this
+        many rows and accumulate the gradients; the update is the same as without chunks
+        (each chunk's loss is weighted by ``chunk_rows / minibatch_rows``), memory is bounded
+    :param rollout_buffer_class: rollout buffer class (default: SB3's ``RolloutBuffer``)
+    :param rollout_buffer_kwargs: its keyword arguments
+    :param target_kl: early-stop an update's epochs when the approximate KL exceeds
+        ``1.5 * target_kl``; ``None``: no limit
+    :param stats_window_size: episodes averaged for ``rollout/`` logs
+    :param tensorboard_log: tensorboard log folder
+    :param policy_kwargs: policy arguments; must include ``layout``
+    :param verbose: verbosity level
+    :param seed: random seed
+    :param device: torch device
+    :param _init_setup_model: build the networks now
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = POLICY_ALIASES
+    policy: MAPPOPolicy
+
+    def __init__(
+        self,
+        policy: str | type[MAPPOPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = LinearSchedule(5e-4, 0.0, 1.0),
+        critic_learning_rate: float | Schedule = LinearSchedule(5e-4, 0.0, 1.0),
+        n_steps: int = 200,
+        batch_size: int | None = None,
+        n_epochs: int = 5,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float | Schedule = 0.2,
+        clip_range_vf: float | Schedule | None = 0.2,
+        normalize_advantage: bool = True,
+        ent_coef: float = 0.01,
+        vf_coef: float = 1.0,
+        max_grad_norm: float | None = 10.0,
+        critic_max_grad_norm: float | None = 10.0,
+        huber_delta: float | None = 10.0,
+        partition_coef: float = 1.0,
+        gradient_chunk_size: int | None = None,
+        rollout_buffer_class: type[RolloutBuffer] | None = None,
+        rollout_buffer_kwargs: dict[str, Any] | None = None,
+        target_kl: float | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if policy_kwargs is not None and "critic_lr_schedule" in policy_kwargs:
+            raise ValueError("pass the critic's learning rate as HEPNPPO(critic_learning_rate=...), not in policy_kwargs")
+        # PPO.__init__ insists on an integer batch size: go to OnPolicyAlgorithm directly.
+        OnPolicyAlgorithm.__init__(
+            self,
+            policy,
+            env,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,  # type: ignore[arg-type]
+            use_sde=False,
+            sde_sample_freq=-1,
+            rollout_buffer_class=rollout_buffer_class,
+            rollout_buffer_kwargs=rollout_buffer_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            _init_setup_model=False,
+            supported_action_spaces=(spaces.Box,),
+        )
+        for name, value in (("batch_size", batch_size), ("gradient_chunk_size", gradient_chunk_size)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+                raise ValueError(f"{name} must be None or an integer >= 1, got {value!r}")
+        if huber_delta is not None and not huber_delta > 0:
+            raise ValueError(f"huber_delta must be None or > 0, got {huber_delta!r}")
+        if not partition_coef >= 0:
+            raise ValueError(f"partition_coef must be >= 0, got {partition_coef!r}")
+        if self.env is not None:
+            buffer_size = self.env.num_envs * self.n_steps
+            if normalize_advantage and min(buffer_size, batch_size or buffer_size) < 2:
+                raise ValueError(
+                    "advantage normalisation needs minibatches of at least 2 rows "
+                    f"(n_steps={self.n_steps}, n_envs={self.env.num_envs}, batch_size={batch_size})"
+                )
+            if batch_size is not None and buffer_size % batch_size > 0:
+                warnings.warn(
+                    f"batch_size={batch_size} does not divide the rollout size n_steps * n_envs = {buffer_size}: "
+                    f"the last minibatch of each epoch has {buffer_size % batch_size} rows"
+                )
+
+        self.batch_size = batch_size  # type: ignore[assignment]
+        self.n_epochs = n_epochs
+        self.clip_range = clip_range
+        self.clip_range_vf = clip_range_vf
+        self.normalize_advantage = normalize_advantage
+        self.target_kl = target_kl
+        self.critic_learning_rate = critic_learning_rate
+        self.critic_max_grad_norm = critic_max_grad_norm
+        self.huber_delta = huber_delta
+        self.partition_coef = partition_coef
+        self.gradient_chunk_size = gradient_chunk_size
+
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup
+    def _setup_lr_schedule(self) -> None:
+        """Both learning rates as SB3 schedules."""
+        self.lr_schedule = FloatSchedule(self.learning_rate)
+        self.critic_lr_schedule = FloatSchedule(self.critic_learning_rate)
+
+    def _setup_model(self) -> None:
+        # OnPolicyAlgorithm._setup_model, with the critic's schedule passed to the policy
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        if self.rollout_buffer_class is None:
+            if isinstance(self.observation_space, spaces.Dict):
+                self.rollout_buffer_class = DictRolloutBuffer
+            else:
+                self.rollout_buffer_class = RolloutBuffer
+        self.rollout_buffer = self.rollout_buffer_class(
+            self.n_steps,
+            self.observation_space,  # type: ignore[arg-type]
+            self.action_space,
+            device=self.device,
+            gamma=self.gamma,
+            gae_lambda=self.gae_lambda,
+            n_envs=self.n_envs,
+            **self.rollout_buffer_kwargs,
+        )
+        if not (isinstance(self.policy_class, type) and issubclass(self.policy_class, MAPPOPolicy)):
+            raise TypeError(f"HEPNPPO trains MAPPOPolicy subclasses, got {self.policy_class!r}")
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            critic_lr_schedule=self.critic_lr_schedule,
+            **self.policy_kwargs,
+        )
+        self.policy = self.policy.to(self.device)
+
+        # PPO._setup_model: schedules for policy and value clipping
+        self.clip_range = FloatSchedule(self.clip_range)
+        if self.clip_range_vf is not None:
+            if isinstance(self.clip_range_vf, (float, int)):
+                assert self.clip_range_vf > 0, "`clip_range_vf` must be positive, pass `None` to deactivate vf clipping"
+            self.clip_range_vf = FloatSchedule(self.clip_range_vf)
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer", "policy.critic_optimizer"], []
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer | None = None) -> None:
+        """Set both learning rates from their schedules at the current progress, and log them.
+
+        :param optimizers: ignored: the actor's and the critic's optimizers are always updated
+        """
+        progress = self._current_progress_remaining
+        actor_lr = self.lr_schedule(progress)
+        critic_lr = self.critic_lr_schedule(progress)
+        self.logger.record("train/learning_rate", actor_lr)
+        self.logger.record("train/actor_learning_rate", actor_lr)
+        self.logger.record("train/critic_learning_rate", critic_lr)
+        update_learning_rate(self.policy.optimizer, actor_lr)
+        update_learning_rate(self.policy.critic_optimizer, critic_lr)
+
+    # ------------------------------------------------------------------ losses
+    def _value_error_loss(self, error: th.Tensor) -> th.Tensor:
+        """Per-row value loss of ``error = target - prediction`` (Huber or half squared error)."""
+        if self.huber_delta is None:
+            return 0.5 * error.pow(2)
+        return F.huber_loss(error, th.zeros_like(error), reduction="none", delta=self.huber_delta)
+
+    def train(self) -> None:
+        """Update the policy on the current rollout (see the class docstring for the loss)."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate()
+        clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
+        clip_range_vf = None
+        if self.clip_range_vf is not None:
+            clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
+
+        buffer = self.rollout_buffer
+        self.policy.update_value_norm(th.as_tensor(buffer.returns, device=self.device))
+        batch_size = self.batch_size or buffer.buffer_size * buffer.n_envs
+        actor_params = self.policy.actor_parameters()
+        critic_params = self.policy.critic_parameters()
+
+        entropy_losses, pg_losses, value_losses, aux_losses, clip_fractions = [], [], [], [], []
+        approx_kl_divs: list[float] = []
+        loss_value = float("nan")
+        continue_training = True
+        for epoch in range(self.n_epochs):
+            approx_kl_divs = []
+            for rollout_data in buffer.get(batch_size):
+                n_rows = len(rollout_data.advantages)
+                chunk = self.gradient_chunk_size or n_rows
+                advantages = rollout_data.advantages
+                if self.normalize_advantage and n_rows > 1:
+                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                returns = self.policy.normalize_values(rollout_data.returns)
+                old_values = self.policy.normalize_values(rollout_data.old_values)
+
+                self.policy.optimizer.zero_grad()
+                self.policy.critic_optimizer.zero_grad()
+                stats = np.zeros(7)  # pg, value, entropy, aux, loss, clip fraction, approx kl
+                for start in range(0, n_rows, chunk):
+                    rows = slice(start, start + chunk)
+                    weight = min(chunk, n_rows - start) / n_rows
+                    values, log_prob, entropy = self.policy.evaluate_actions_normalized(
+                        rollout_data.observations[rows], rollout_data.actions[rows]
+                    )
+                    values = values.flatten()
+                    aux_loss = self.policy.auxiliary_loss()
+
+                    log_ratio = log_prob - rollout_data.old_log_prob[rows]
+                    ratio = th.exp(log_ratio)
+                    adv = advantages[rows]
+                    policy_loss = -th.min(adv * ratio, adv * th.clamp(ratio, 1 - clip_range, 1 + clip_range)).mean()
+
+                    value_loss = self._value_error_loss(returns[rows] - values)
+                    if clip_range_vf is not None:
+                        values_clipped = old_values[rows] + th.clamp(values - old_values[rows], -clip_range_vf, clip_range_vf)
+                        value_loss = th.max(value_loss, self._value_error_loss(returns[rows] - values_clipped))
+                    value_loss = value_loss.mean()
+
+                    entropy_loss = -th.mean(-log_prob) if entropy is None else -th.mean(entropy)
+
+                    loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                    if aux_loss is not None:
+                        loss = loss + self.partition_coef * aux_loss
+                    (loss * weight).backward()
+
+                    with th.no_grad():
+                        stats += weight * np.array(
+                            [
+                                policy_loss.item(),
+                                value_loss.item(),
+                                entropy_loss.item(),
+                                0.0 if aux_loss is None else float(aux_loss.item()),
+                                loss.item(),
+                                th.mean((th.abs(ratio - 1) > clip_range).float()).item(),
+                                th.mean((th.exp(log_ratio) - 1) - log_ratio).item(),
+                            ]
+                        )
+
+                pg_losses.append(stats[0])
+                value_losses.append(stats[1])
+                entropy_losses.append(stats[2])
+                aux_losses.append(stats[3])
+                loss_value = stats[4]
+                clip_fractions.append(stats[5])
+                approx_kl_div = stats[6]
+                approx_kl_divs.append(approx_kl_div)
+
+                if self.target_kl is not None and approx_kl_div > 1.5 * self.target_kl:
+                    continue_training = False
+                    self.policy.optimizer.zero_grad()
+                    self.policy.critic_optimizer.zero_grad()
+                    if self.verbose >= 1:
+                        print(f"Early stopping at step {epoch} due to reaching max kl: {approx_kl_div:.2f}")
+                    break
+
+                # separate clipping: the critic's large gradients must not shrink the actor's
+                if self.max_grad_norm is not None:
+                    th.nn.utils.clip_grad_norm_(actor_params, self.max_grad_norm)
+                if self.critic_max_grad_norm is not None:
+                    th.nn.utils.clip_grad_norm_(critic_params, self.critic_max_grad_norm)
+                self.policy.optimizer.step()
+                self.policy.critic_optimizer.step()
+
+            self._n_updates += 1
+            if not continue_training:
+                break
+
+        explained_var = explained_variance(buffer.values.flatten(), buffer.returns.flatten())
+
+        self.logger.record("train/entropy_loss", np.mean(entropy_losses))
+        self.logger.record("train/policy_gradient_loss", np.mean(pg_losses))
+        self.logger.record("train/value_loss", np.mean(value_losses))
+        self.logger.record("train/partition_loss", np.mean(aux_losses))
+        self.logger.record("train/approx_kl", np.mean(approx_kl_divs))
+        self.logger.record("train/clip_fraction", np.mean(clip_fractions))
+        self.logger.record("train/loss", loss_value)
+        self.logger.record("train/explained_variance", explained_var)
+        self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
+        if self.policy.value_norm is not None:
+            mean, std = self.policy.value_norm.mean_std()
+            self.logger.record("train/value_norm_mean", mean)
+            self.logger.record("train/value_norm_std", std)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/clip_range", clip_range)
+        if clip_range_vf is not None:
+            self.logger.record("train/clip_range_vf", clip_range_vf)
+
+    def learn(
+        self: SelfHEPNPPO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "HEPNPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfHEPNPPO:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
