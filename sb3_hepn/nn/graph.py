@@ -1,0 +1,62 @@
+"""Observation rows -> batched graphs ``(X, H, A, mask)`` for the equivariant networks.
+
+Node 0 is the ego agent, node ``k + 1`` is slot ``k`` of the layout (see :mod:`envs.layout`).
+
+- ``X`` (B, M, 2, 2): channel 0 the position relative to the ego (the ego sits at the
+  origin, so the graph is translation-invariant by construction), channel 1 the velocity;
+- ``H`` (B, M, F): invariant scalars ``[is_ego, type one-hot, dist, cos, speed, extras]``
+  (and ``sin`` when ``use_sin``: a pseudo-scalar, which makes the network SO(2)- but not
+  O(2)-equivariant);
+- ``A`` (B, M, M): 1 between two present nodes, 0 elsewhere and on the diagonal;
+- ``mask`` (B, M): present nodes.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from envs.layout import EGO_DIM, GraphLayout
+
+
+class Graph(NamedTuple):
+    """A batch of padded graphs."""
+
+    X: torch.Tensor
+    H: torch.Tensor
+    A: torch.Tensor
+    mask: torch.Tensor
+
+
+def node_feature_dim(layout: GraphLayout, use_sin: bool = False) -> int:
+    """``F``, the width of ``H`` built from ``layout``."""
+    type_dim = layout.offsets()["type"].stop - layout.offsets()["type"].start
+    return 1 + type_dim + 2 + int(use_sin) + 1 + layout.n_extra
+
+
+def observation_to_graph(part: torch.Tensor, layout: GraphLayout, use_sin: bool = False) -> Graph:
+    """Build the graph of every row of ``part`` (B, layout.size)."""
+    f = layout.offsets()
+    ego, slots = layout.split(part)
+    batch = part.shape[0]
+    present = slots[..., f["present"].start] > 0.5
+    mask = torch.cat([present.new_ones(batch, 1), present], dim=1)
+
+    ego_x = torch.stack([torch.zeros_like(ego[:, 0:2]), ego[:, 2:EGO_DIM]], dim=1)  # (B, 2, 2)
+    slot_x = torch.stack([slots[..., f["rel_pos"]], slots[..., f["vel"]]], dim=2)  # (B, S, 2, 2)
+    X = torch.cat([ego_x[:, None], slot_x], dim=1)
+
+    type_dim = f["type"].stop - f["type"].start
+    ego_type = part.new_zeros(batch, 1, type_dim)
+    ego_type[..., 0] = 1.0  # the ego is an agent
+    scalars = [slots[..., f["dist"]], slots[..., f["cos"]]] + ([slots[..., f["sin"]]] if use_sin else [])
+    slot_h = torch.cat([part.new_zeros(batch, layout.n_slots, 1), slots[..., f["type"]], *scalars,
+                        slot_x[:, :, 1].norm(dim=-1, keepdim=True), slots[..., f["extra"]]], dim=-1)
+    ego_h = torch.cat([part.new_ones(batch, 1, 1), ego_type, part.new_zeros(batch, 1, len(scalars)),
+                       ego_x[:, None, 1].norm(dim=-1, keepdim=True), part.new_zeros(batch, 1, layout.n_extra)], dim=-1)
+    H = torch.cat([ego_h, slot_h], dim=1)
+
+    m = mask.to(part.dtype)
+    A = m[:, :, None] * m[:, None, :] * (1.0 - torch.eye(mask.shape[1], dtype=part.dtype, device=part.device))
+    return Graph(X, H, A, mask)
