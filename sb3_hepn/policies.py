@@ -414,12 +414,14 @@ class MAPPOMlpPolicy(MAPPOPolicy):
     def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
         actor_in = self.layout.actor.size
         critic_in = actor_in if self.layout.critic is None else self.layout.critic.size
-        actor_body, actor_out = _mlp(actor_in, self._pi_arch, self.activation_fn, self.feature_norm, self.hidden_layer_norm)
-        critic_body, critic_out = _mlp(critic_in, self._vf_arch, self.activation_fn, self.feature_norm, self.hidden_layer_norm)
+        norms = (self.feature_norm, self.hidden_layer_norm)
+        actor_body, actor_out = _mlp(actor_in, self._pi_arch, self.activation_fn, *norms)
+        critic_body, critic_out = _mlp(critic_in, self._vf_arch, self.activation_fn, *norms)
         action_net = nn.Linear(actor_out, self.action_dim)
         value_net = nn.Linear(critic_out, 1)
         if self.ortho_init:
-            for module, gain in ((actor_body, np.sqrt(2)), (critic_body, np.sqrt(2)), (action_net, 0.01), (value_net, 1.0)):
+            gains = ((actor_body, np.sqrt(2)), (critic_body, np.sqrt(2)), (action_net, 0.01), (value_net, 1.0))
+            for module, gain in gains:
                 module.apply(lambda m, gain=gain: self._init_linear(m, gain))
         return nn.Sequential(actor_body, action_net), nn.Sequential(critic_body, value_net)
 

@@ -156,7 +156,9 @@ class HEPNPPO(PPO):
         _init_setup_model: bool = True,
     ) -> None:
         if policy_kwargs is not None and "critic_lr_schedule" in policy_kwargs:
-            raise ValueError("pass the critic's learning rate as HEPNPPO(critic_learning_rate=...), not in policy_kwargs")
+            raise ValueError(
+                "pass the critic's learning rate as HEPNPPO(critic_learning_rate=...), not in policy_kwargs"
+            )
         # PPO.__init__ insists on an integer batch size: go to OnPolicyAlgorithm directly.
         OnPolicyAlgorithm.__init__(
             self,
@@ -333,7 +335,8 @@ class HEPNPPO(PPO):
 
                     value_loss = self._value_error_loss(returns[rows] - values)
                     if clip_range_vf is not None:
-                        values_clipped = old_values[rows] + th.clamp(values - old_values[rows], -clip_range_vf, clip_range_vf)
+                        delta = th.clamp(values - old_values[rows], -clip_range_vf, clip_range_vf)
+                        values_clipped = old_values[rows] + delta
                         value_loss = th.max(value_loss, self._value_error_loss(returns[rows] - values_clipped))
                     value_loss = value_loss.mean()
 
