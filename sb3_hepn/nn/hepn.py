@@ -12,9 +12,21 @@
     V            = phi_V(H_out)                                        critic
     Q            = phi_Q(H_out, ||a||_2)                               off-policy critic
 
-with ``Xhat = X^(L) - X^(0)`` and ``Xhat_map = X_map - X^(0)``. The heads are read at node 0
-(the ego). Absent nodes' ``X`` and ``H`` are replaced by 0 on entry, so whatever they hold
-has exactly no influence.
+with ``Xhat = X^(L) - X^(0)`` and ``Xhat_map = X_map - X^(0)``.
+
+Decisions (where SPEC leaves room):
+
+- the heads are evaluated at node 0 (the ego) only, unless ``all_nodes=True``;
+- absent nodes' ``X`` and ``H`` are replaced by 0 on entry, so whatever they hold has
+  exactly no influence (bit for bit). A node that is present but has no edges still takes
+  part in the ECM pooling, so "outside the visual range" must be expressed by the mask;
+- the partition loss uses the *input* positions ``X^(0)`` (channel 0) and the masked ``A``:
+  it scores the assignment against the physical layout, not against learned coordinates;
+- critic: ``phi_o`` is Linear-SiLU-Linear-SiLU to ``hidden_dim`` features, ``phi_V`` one
+  Linear; the actor's ``phi_o`` ends linearly in C coefficients (Eq. 17 unbounded; SB3
+  clips actions);
+- the edge and Gram invariants enter the MLPs unscaled (as in EGNN): keep the coordinates
+  O(1), e.g. by dividing X by the visual range (a scalar factor keeps every symmetry).
 """
 
 from __future__ import annotations
@@ -62,7 +74,12 @@ class ActionModule(nn.Module):
 
 
 def equivariant_action(Xhat_map: Tensor, H_out: Tensor) -> Tensor:
-    """Eq. 17: ``a_i = sum_c (X_map_i,c - X_i,c^(0)) H_out_i,c``: (..., C, n), (..., C) -> (..., n)."""
+    """Eq. 17: ``a_i = sum_c (X_map_i,c - X_i,c^(0)) H_out_i,c``.
+
+    :param Xhat_map: (..., C, n) ``X_map - X^(0)``
+    :param H_out: (..., C) one coefficient per channel
+    :return: (..., n)
+    """
     return (Xhat_map * H_out[..., None]).sum(-2)
 
 
@@ -110,6 +127,7 @@ class HEPN(nn.Module):
     :param sigma: length scale of the partition loss affinity
     :param beta: weight of L_orth in the partition loss
     :param coord_init_gain: xavier gain of the phi_x last layers
+    :param coord_hidden_dim: hidden width of the phi_x MLPs (None: ``hidden_dim``, as EGNN)
     """
 
     def __init__(
@@ -125,6 +143,7 @@ class HEPN(nn.Module):
         sigma: float = 1.0,
         beta: float = 1.0,
         coord_init_gain: float = 1e-3,
+        coord_hidden_dim: int | None = None,
     ) -> None:
         super().__init__()
         if out not in OUTPUTS:
@@ -132,10 +151,10 @@ class HEPN(nn.Module):
         self.out, self.sigma, self.beta = out, sigma, beta
         self.norm = nn.LayerNorm(node_in_dim)
         self.embed = nn.Linear(node_in_dim, hidden_dim)
-        self.egn_low = EGN(hidden_dim, n_layers, n_channels, coord_init_gain=coord_init_gain)
+        coord = dict(coord_init_gain=coord_init_gain, coord_hidden_dim=coord_hidden_dim)
+        self.egn_low = EGN(hidden_dim, n_layers, n_channels, **coord)
         self.ecm = EquivariantClusterModule(hidden_dim, n_clusters, pooling)
-        self.egn_high = EGN(hidden_dim, n_high_layers, n_channels,
-                            coord_init_gain=coord_init_gain)
+        self.egn_high = EGN(hidden_dim, n_high_layers, n_channels, **coord)
         if out == "action":
             self.action_module = ActionModule(hidden_dim, n_channels, n_channels)
         else:
