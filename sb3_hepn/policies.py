@@ -23,10 +23,12 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from envs.layout import ObservationLayout
+from envs.layout import GraphLayout, ObservationLayout
+from sb3_hepn.nn.graph import node_feature_dim, observation_to_graph
+from sb3_hepn.nn.hepn import HEPN
 from sb3_hepn.value_norm import ValueNorm
 
-__all__ = ["MAPPOPolicy", "MAPPOMlpPolicy"]
+__all__ = ["MAPPOPolicy", "MAPPOMlpPolicy", "HEPNPolicy"]
 
 
 class MAPPOPolicy(ActorCriticPolicy):
@@ -440,6 +442,105 @@ class MAPPOMlpPolicy(MAPPOPolicy):
                 ortho_init=self.ortho_init,
                 feature_norm=self.feature_norm,
                 hidden_layer_norm=self.hidden_layer_norm,
+            )
+        )
+        return data
+
+
+class GraphHead(nn.Module):
+    """One graph part of the observation -> graph -> HEPN -> actor mean or critic value.
+
+    Sets ``last_auxiliary_loss`` to HEPN's partition loss of the same forward pass (only
+    while gradients are enabled, i.e. during training).
+
+    :param layout: the graph part this head reads
+    :param network: a :class:`~sb3_hepn.nn.HEPN` with ``out="action"`` or ``out="value"``
+    :param use_sin: feed the pseudo-scalar ``sin(theta)`` (SO(2)- instead of O(2)-equivariant)
+    """
+
+    def __init__(self, layout: GraphLayout, network: HEPN, use_sin: bool = False) -> None:
+        super().__init__()
+        self.layout, self.network, self.use_sin = layout, network, use_sin
+        self.last_auxiliary_loss: th.Tensor | None = None
+
+    def forward(self, part: th.Tensor) -> th.Tensor:
+        graph = observation_to_graph(part, self.layout, self.use_sin)
+        out = self.network(*graph)
+        self.last_auxiliary_loss = out.partition_loss if th.is_grad_enabled() else None
+        return out.action if self.network.out == "action" else out.value
+
+
+class HEPNPolicy(MAPPOPolicy):
+    """HEPN actor and HEPN critic (SPEC.md; supplement 3.1), trained by :class:`~sb3_hepn.HEPNPPO`.
+
+    The actor builds the ego agent's local graph from the actor part of each row and outputs
+    Eq. 17's equivariant mean velocity; the critic, an independent HEPN, builds the global
+    graph from the critic part and outputs ``phi_V(H_out)`` at the ego's node. Both add
+    their partition loss (Eq. 11) to :meth:`auxiliary_loss`. The default network is
+    O(2)-equivariant and translation- and permutation-invariant in the observed nodes.
+
+    :param observation_space: a 1-D ``Box`` of length ``layout.size``
+    :param action_space: a 2-D ``Box`` (planar velocity)
+    :param lr_schedule: learning-rate schedule of the actor
+    :param layout: the observation layout (required; ``venv.layout``)
+    :param hidden_dim: hidden size of every MLP (Table 1: 128)
+    :param n_layers: EGN layers before the cluster module
+    :param n_high_layers: EGN layers on the cluster graph
+    :param n_clusters: K, clusters of the soft assignment
+    :param pooling: ``"mean"`` (count-normalised, default) or ``"sum"`` (the supplement's)
+    :param sigma: length scale of the partition-loss affinity (about the visual range)
+    :param beta: weight of ``L_orth`` in the partition loss
+    :param coord_hidden_dim: hidden width of the coordinate MLPs ``phi_x`` (None: ``hidden_dim``)
+    :param use_sin: also feed ``sin(theta)``, which makes the policy only SO(2)-equivariant
+    :param kwargs: the remaining arguments of :class:`MAPPOPolicy`
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        layout: ObservationLayout | None = None,
+        hidden_dim: int = 128,
+        n_layers: int = 2,
+        n_high_layers: int = 1,
+        n_clusters: int = 3,
+        pooling: str = "mean",
+        sigma: float = 1.0,
+        beta: float = 1.0,
+        coord_hidden_dim: int | None = None,
+        use_sin: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        if action_space.shape != (2,):
+            raise ValueError(f"HEPNPolicy needs planar actions of shape (2,), got {action_space.shape}")
+        for name, value in (("hidden_dim", hidden_dim), ("n_layers", n_layers), ("n_clusters", n_clusters)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        self.hidden_dim, self.n_layers, self.n_high_layers = hidden_dim, n_layers, n_high_layers
+        self.n_clusters, self.pooling, self.sigma, self.beta = n_clusters, pooling, sigma, beta
+        self.coord_hidden_dim, self.use_sin = coord_hidden_dim, use_sin
+        super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
+
+    def _hepn(self, layout: GraphLayout, out: str) -> GraphHead:
+        network = HEPN(
+            node_feature_dim(layout, self.use_sin), self.hidden_dim, n_channels=2, n_layers=self.n_layers,
+            n_high_layers=self.n_high_layers, n_clusters=self.n_clusters, pooling=self.pooling, out=out,
+            sigma=self.sigma, beta=self.beta, coord_hidden_dim=self.coord_hidden_dim,
+        )
+        return GraphHead(layout, network, self.use_sin)
+
+    def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
+        critic_layout = self.layout.critic if self.layout.critic is not None else self.layout.actor
+        return self._hepn(self.layout.actor, "action"), self._hepn(critic_layout, "value")
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                hidden_dim=self.hidden_dim, n_layers=self.n_layers, n_high_layers=self.n_high_layers,
+                n_clusters=self.n_clusters, pooling=self.pooling, sigma=self.sigma, beta=self.beta,
+                coord_hidden_dim=self.coord_hidden_dim, use_sin=self.use_sin,
             )
         )
         return data
