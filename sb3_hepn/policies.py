@@ -466,7 +466,7 @@ class GraphHead(nn.Module):
     def forward(self, part: th.Tensor) -> th.Tensor:
         graph = observation_to_graph(part, self.layout, self.use_sin)
         out = self.network(*graph)
-        self.last_auxiliary_loss = out.partition_loss if th.is_grad_enabled() else None
+        self.last_auxiliary_loss = out.partition_loss
         return out.action if self.network.out == "action" else out.value
 
 
@@ -483,14 +483,17 @@ class HEPNPolicy(MAPPOPolicy):
     :param action_space: a 2-D ``Box`` (planar velocity)
     :param lr_schedule: learning-rate schedule of the actor
     :param layout: the observation layout (required; ``venv.layout``)
-    :param hidden_dim: hidden size of every MLP (Table 1: 128)
+    :param hidden_dim: size of the node features and of the node MLPs (Table 1: 128)
+    :param message_dim: size of the edge messages and of the edge MLPs, which run on all
+        M^2 node pairs and dominate the cost (None: ``hidden_dim``). The default 32 keeps
+        CPU training fast; see ``benchmarks/training_throughput.py``
     :param n_layers: EGN layers before the cluster module
     :param n_high_layers: EGN layers on the cluster graph
     :param n_clusters: K, clusters of the soft assignment
     :param pooling: ``"mean"`` (count-normalised, default) or ``"sum"`` (the supplement's)
     :param sigma: length scale of the partition-loss affinity (about the visual range)
     :param beta: weight of ``L_orth`` in the partition loss
-    :param coord_hidden_dim: hidden width of the coordinate MLPs ``phi_x`` (None: ``hidden_dim``)
+    :param coord_hidden_dim: hidden width of the coordinate MLPs ``phi_x`` (None: ``message_dim``)
     :param use_sin: also feed ``sin(theta)``, which makes the policy only SO(2)-equivariant
     :param kwargs: the remaining arguments of :class:`MAPPOPolicy`
     """
@@ -501,13 +504,14 @@ class HEPNPolicy(MAPPOPolicy):
         action_space: spaces.Space,
         lr_schedule: Schedule,
         layout: ObservationLayout | None = None,
-        hidden_dim: int = 128,
-        n_layers: int = 2,
+        hidden_dim: int = 64,
+        n_layers: int = 1,
         n_high_layers: int = 1,
         n_clusters: int = 3,
         pooling: str = "mean",
         sigma: float = 1.0,
         beta: float = 1.0,
+        message_dim: int | None = 16,
         coord_hidden_dim: int | None = None,
         use_sin: bool = False,
         **kwargs: Any,
@@ -519,14 +523,14 @@ class HEPNPolicy(MAPPOPolicy):
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         self.hidden_dim, self.n_layers, self.n_high_layers = hidden_dim, n_layers, n_high_layers
         self.n_clusters, self.pooling, self.sigma, self.beta = n_clusters, pooling, sigma, beta
-        self.coord_hidden_dim, self.use_sin = coord_hidden_dim, use_sin
+        self.message_dim, self.coord_hidden_dim, self.use_sin = message_dim, coord_hidden_dim, use_sin
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
     def _hepn(self, layout: GraphLayout, out: str) -> GraphHead:
         network = HEPN(
             node_feature_dim(layout, self.use_sin), self.hidden_dim, n_channels=2, n_layers=self.n_layers,
             n_high_layers=self.n_high_layers, n_clusters=self.n_clusters, pooling=self.pooling, out=out,
-            sigma=self.sigma, beta=self.beta, coord_hidden_dim=self.coord_hidden_dim,
+            sigma=self.sigma, beta=self.beta, coord_hidden_dim=self.coord_hidden_dim, message_dim=self.message_dim,
         )
         return GraphHead(layout, network, self.use_sin)
 
@@ -540,7 +544,7 @@ class HEPNPolicy(MAPPOPolicy):
             dict(
                 hidden_dim=self.hidden_dim, n_layers=self.n_layers, n_high_layers=self.n_high_layers,
                 n_clusters=self.n_clusters, pooling=self.pooling, sigma=self.sigma, beta=self.beta,
-                coord_hidden_dim=self.coord_hidden_dim, use_sin=self.use_sin,
+                message_dim=self.message_dim, coord_hidden_dim=self.coord_hidden_dim, use_sin=self.use_sin,
             )
         )
         return data

@@ -45,7 +45,8 @@ def channel_pair_products(V: Tensor, pairs: Tensor) -> Tensor:
     :param pairs: (2, P) long, channel index pairs (``torch.triu_indices(C, C)``)
     :return: (..., P) invariants
     """
-    return (V[..., pairs[0], :] * V[..., pairs[1], :]).sum(-1)
+    # a product per pair of views: several times faster than gathering with pairs[0], pairs[1]
+    return torch.stack([(V[..., a, :] * V[..., b, :]).sum(-1) for a, b in pairs.t().tolist()], -1)
 
 
 class EGNLayer(nn.Module):
@@ -55,13 +56,14 @@ class EGNLayer(nn.Module):
     with broadcast sums, so the (B, M, M, 2 hid + ...) concatenation is never built. It is
     initialised exactly like the equivalent single Linear on the concatenation.
 
-    :param hidden_dim: size of ``h`` and of the messages
+    :param hidden_dim: size of ``h``
     :param n_channels: number C of vector channels per node
     :param edge_dim_extra: size of optional extra invariant edge features passed to forward
     :param coord_init_gain: xavier gain of phi_x's last layer (EGNN uses 1e-3)
-    :param coord_hidden_dim: hidden width of phi_x; None (default) is ``hidden_dim`` as in
-        EGNN. phi_x runs on every edge: a narrow one (e.g. 32) saves ~20% of a layer's time
+    :param coord_hidden_dim: hidden width of phi_x; None (default) is ``message_dim``
     :param eps: guard of the weighted-mean denominators
+    :param message_dim: size of the messages ``m_ij`` (None: ``hidden_dim``, as EGNN). The
+        message MLPs run on all M^2 edges and dominate the cost: their width sets the speed
     """
 
     def __init__(
@@ -72,24 +74,26 @@ class EGNLayer(nn.Module):
         coord_init_gain: float = 1e-3,
         coord_hidden_dim: int | None = None,
         eps: float = 1e-8,
+        message_dim: int | None = None,
     ) -> None:
         super().__init__()
         self.hidden_dim, self.n_channels, self.edge_dim_extra, self.eps = (
             hidden_dim, n_channels, edge_dim_extra, eps)
+        message_dim = message_dim or hidden_dim
         self.register_buffer("pairs", torch.triu_indices(n_channels, n_channels), persistent=False)
         edge_in = self.pairs.shape[1] + 1 + edge_dim_extra
         # phi_e: Linear on [h_i, h_j, e_ij] (split into three) -> SiLU -> Linear -> SiLU
-        self.w_i = nn.Linear(hidden_dim, hidden_dim)  # carries the bias
-        self.w_j = nn.Linear(hidden_dim, hidden_dim, bias=False)
-        self.w_e = nn.Linear(edge_in, hidden_dim, bias=False)
-        self.phi_e = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU())
+        self.w_i = nn.Linear(hidden_dim, message_dim)  # carries the bias
+        self.w_j = nn.Linear(hidden_dim, message_dim, bias=False)
+        self.w_e = nn.Linear(edge_in, message_dim, bias=False)
+        self.phi_e = nn.Sequential(nn.SiLU(), nn.Linear(message_dim, message_dim), nn.SiLU())
         # phi_x: one scalar per channel, bounded with tanh in forward
-        coord_hidden_dim = coord_hidden_dim or hidden_dim
+        coord_hidden_dim = coord_hidden_dim or message_dim
         self.phi_x = nn.Sequential(
-            nn.Linear(hidden_dim, coord_hidden_dim), nn.SiLU(),
+            nn.Linear(message_dim, coord_hidden_dim), nn.SiLU(),
             nn.Linear(coord_hidden_dim, n_channels, bias=False))
         self.phi_h = nn.Sequential(
-            nn.Linear(2 * hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim))
+            nn.Linear(hidden_dim + message_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim))
         self._init_split_first_layer(2 * hidden_dim + edge_in)
         nn.init.xavier_uniform_(self.phi_x[-1].weight, gain=coord_init_gain)
 
@@ -100,7 +104,7 @@ class EGNLayer(nn.Module):
             nn.init.uniform_(p, -bound, bound)
 
     def message(self, H: Tensor, e: Tensor) -> Tensor:
-        """``m_ij = phi_e(h_i, h_j, e_ij)``: (B, M, hid), (B, M, M, E) -> (B, M, M, hid)."""
+        """``m_ij = phi_e(h_i, h_j, e_ij)``: (B, M, hid), (B, M, M, E) -> (B, M, M, msg)."""
         return self.phi_e(self.w_i(H)[:, :, None] + self.w_j(H)[:, None, :] + self.w_e(e))
 
     def forward(
@@ -119,13 +123,13 @@ class EGNLayer(nn.Module):
         e = [channel_pair_products(d, self.pairs), w[..., None]]
         if edge_attr is not None:
             e.append(edge_attr)
-        m = self.message(H, torch.cat(e, -1))                      # (B, M, M, hid)
+        m = self.message(H, torch.cat(e, -1))                      # (B, M, M, msg)
         denom = w.sum(-1, keepdim=True).clamp_min(self.eps)        # (B, M, 1)
         # x_i += weighted mean_j d_ij * tanh(phi_x(m_ij)), per channel
         coef = torch.tanh(self.phi_x(m)) * w[..., None]            # (B, M, M, C)
         X = X + (coef[..., None] * d).sum(2) / denom[..., None]
         # h_i += phi_h(h_i, weighted mean_j m_ij); absent nodes keep h
-        m_agg = torch.einsum("bij,bijh->bih", w, m) / denom       # (B, M, hid)
+        m_agg = (w[..., None] * m).sum(2) / denom                 # (B, M, msg)
         H = torch.where(mask[..., None], H + self.phi_h(torch.cat([H, m_agg], -1)), H)
         return X, H
 
@@ -138,7 +142,8 @@ class EGN(nn.Module):
     :param n_channels: number C of vector channels
     :param edge_dim_extra: size of optional extra invariant edge features
     :param coord_init_gain: xavier gain of every phi_x's last layer
-    :param coord_hidden_dim: hidden width of every phi_x (None: ``hidden_dim``)
+    :param coord_hidden_dim: hidden width of every phi_x (None: ``message_dim``)
+    :param message_dim: size of the messages (None: ``hidden_dim``)
     """
 
     def __init__(
@@ -149,10 +154,12 @@ class EGN(nn.Module):
         edge_dim_extra: int = 0,
         coord_init_gain: float = 1e-3,
         coord_hidden_dim: int | None = None,
+        message_dim: int | None = None,
     ) -> None:
         super().__init__()
         self.layers = nn.ModuleList(
-            EGNLayer(hidden_dim, n_channels, edge_dim_extra, coord_init_gain, coord_hidden_dim)
+            EGNLayer(hidden_dim, n_channels, edge_dim_extra, coord_init_gain, coord_hidden_dim,
+                     message_dim=message_dim)
             for _ in range(n_layers))
 
     def forward(

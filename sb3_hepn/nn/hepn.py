@@ -107,8 +107,8 @@ class HEPNOutput(NamedTuple):
     value: Tensor | None             # (B, 1) V (out="value") or Q (out="q")
     h_out: Tensor                    # (B, out_dim) Eq. 16 features at the ego
     P: Tensor                        # (B, M, K) soft assignment
-    partition_loss: Tensor           # () mean over the batch
-    partition_loss_per_graph: Tensor  # (B,)
+    partition_loss: Tensor | None    # () mean over the batch (None when not computed)
+    partition_loss_per_graph: Tensor | None  # (B,)
     node_action: Tensor | None       # (B, M, n) every node's action if requested (actor)
 
 
@@ -127,7 +127,9 @@ class HEPN(nn.Module):
     :param sigma: length scale of the partition loss affinity
     :param beta: weight of L_orth in the partition loss
     :param coord_init_gain: xavier gain of the phi_x last layers
-    :param coord_hidden_dim: hidden width of the phi_x MLPs (None: ``hidden_dim``, as EGNN)
+    :param coord_hidden_dim: hidden width of the phi_x MLPs (None: ``message_dim``)
+    :param message_dim: width of the edge messages and edge MLPs (None: ``hidden_dim``, as
+        EGNN); they run on M^2 edges per graph and dominate the cost
     """
 
     def __init__(
@@ -144,6 +146,7 @@ class HEPN(nn.Module):
         beta: float = 1.0,
         coord_init_gain: float = 1e-3,
         coord_hidden_dim: int | None = None,
+        message_dim: int | None = None,
     ) -> None:
         super().__init__()
         if out not in OUTPUTS:
@@ -151,7 +154,7 @@ class HEPN(nn.Module):
         self.out, self.sigma, self.beta = out, sigma, beta
         self.norm = nn.LayerNorm(node_in_dim)
         self.embed = nn.Linear(node_in_dim, hidden_dim)
-        coord = dict(coord_init_gain=coord_init_gain, coord_hidden_dim=coord_hidden_dim)
+        coord = dict(coord_init_gain=coord_init_gain, coord_hidden_dim=coord_hidden_dim, message_dim=message_dim)
         self.egn_low = EGN(hidden_dim, n_layers, n_channels, **coord)
         self.ecm = EquivariantClusterModule(hidden_dim, n_clusters, pooling)
         self.egn_high = EGN(hidden_dim, n_high_layers, n_channels, **coord)
@@ -170,6 +173,7 @@ class HEPN(nn.Module):
         mask: Tensor,
         action: Tensor | None = None,
         all_nodes: bool = False,
+        with_partition_loss: bool | None = None,
     ) -> HEPNOutput:
         """
         :param X: (B, M, C, n) vectors, node 0 the ego
@@ -178,6 +182,8 @@ class HEPN(nn.Module):
         :param mask: (B, M) bool, present nodes
         :param action: (B, n) action for ``out="q"``
         :param all_nodes: also return every node's action (actor)
+        :param with_partition_loss: compute the partition loss (default: only while gradients
+            are enabled; otherwise both partition-loss fields are ``None``)
         """
         zero = torch.zeros((), dtype=X.dtype, device=X.device)
         X0 = torch.where(mask[..., None, None], X, zero)
@@ -189,7 +195,9 @@ class HEPN(nn.Module):
         Xh, Hh = self.egn_high(g.X_high, g.H_high, g.A_high, ones)
         X_map, H_map = remap(g.P, Xh, Hh)
         Xhat, Xhat_map = XL - X0, X_map - X0
-        part = partition_loss(g.P, X0[:, :, 0], A, mask, self.sigma, self.beta, "none")
+        if with_partition_loss is None:
+            with_partition_loss = torch.is_grad_enabled()
+        part = partition_loss(g.P, X0[:, :, 0], A, mask, self.sigma, self.beta, "none") if with_partition_loss else None
         # heads at the ego only, unless every node's action is asked for
         sl = slice(None) if all_nodes and self.out == "action" else slice(0, 1)
         H_out = self.action_module(Xhat[:, sl], Xhat_map[:, sl], HL[:, sl], H_map[:, sl])
@@ -205,7 +213,7 @@ class HEPN(nn.Module):
             if action is None:
                 raise ValueError("out='q' needs the action")
             value = self.q_head(H_out[:, 0], action)
-        return HEPNOutput(act, value, H_out[:, 0], g.P, part.mean(), part, node_action)
+        return HEPNOutput(act, value, H_out[:, 0], g.P, None if part is None else part.mean(), part, node_action)
 
     def q_value(self, h_out: Tensor, action: Tensor) -> Tensor:
         """``Q = phi_Q(H_out, ||a||_2)`` from a forward pass's ``h_out`` (out="q")."""

@@ -1,0 +1,90 @@
+"""Training throughput of HEPN-PPO against SB3's MlpPolicy PPO, side by side in one run.
+
+Every cell trains on the same VecEnv (Rendezvous, ``--copies`` env copies of N agents) with
+the same rollout settings (``n_steps`` 200 per row, one full-batch minibatch, 5 epochs) and
+reports training agent-steps/s (rollout collection plus updates, after one warm-up update)
+and the peak resident memory of its own process (each cell runs in a fresh subprocess).
+
+Run: ``python -m benchmarks.training_throughput [--agents 4 8 16] [--memory-agents 32]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+METHODS = {
+    "sb3-mlp": "SB3 PPO MlpPolicy (reference)",
+    "hepn": "HEPN-PPO, HEPNPolicy defaults",
+    "hepn-wide": "HEPN-PPO, hidden 128 / messages 128 / 2 EGN layers",
+}
+
+
+def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int | None) -> dict:
+    import torch
+    from stable_baselines3 import PPO
+
+    from sb3_hepn import HEPNPPO, make_vec_env
+
+    torch.set_num_threads(2)
+    venv = make_vec_env("rendezvous", copies, dict(n_agents=n_agents), seed=0)
+    rows = 200 * venv.num_envs
+    if method == "sb3-mlp":
+        model = PPO("MlpPolicy", venv, n_steps=200, batch_size=rows, n_epochs=5, seed=0)
+    else:
+        extra = dict(hidden_dim=128, message_dim=128, n_layers=2) if method == "hepn-wide" else {}
+        model = HEPNPPO("HEPNPolicy", venv, n_steps=200, gradient_chunk_size=chunk, seed=0,
+                        policy_kwargs=dict(layout=venv.layout, **extra))
+    model.learn(rows)  # warm-up: allocations, numba, first update
+    start = time.perf_counter()
+    model.learn(updates * rows, reset_num_timesteps=False)
+    seconds = time.perf_counter() - start
+    peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    return {"method": method, "N": n_agents, "agent_steps_per_s": updates * rows / seconds, "peak_gb": peak_gb}
+
+
+def _subprocess_cell(method: str, n_agents: int, args) -> dict:
+    cmd = [sys.executable, "-m", "benchmarks.training_throughput", "--cell", method, str(n_agents),
+           "--copies", str(args.copies), "--updates", str(args.updates)]
+    if args.chunk:
+        cmd += ["--chunk", str(args.chunk)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--agents", type=int, nargs="+", default=[4, 8, 16])
+    parser.add_argument("--memory-agents", type=int, nargs="*", default=[32], help="N for the peak-memory row")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--copies", type=int, default=4)
+    parser.add_argument("--updates", type=int, default=1)
+    parser.add_argument("--chunk", type=int, default=2048, help="HEPN gradient_chunk_size (rows)")
+    parser.add_argument("--cell", nargs=2, metavar=("METHOD", "N"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.cell:
+        print(json.dumps(run_cell(args.cell[0], int(args.cell[1]), args.copies, args.updates, args.chunk)))
+        return
+
+    print(f"Rendezvous, {args.copies} copies, n_steps 200, 1 minibatch, 5 epochs; HEPN gradient chunks of {args.chunk} rows")
+    print(f"{'method':<10} {'N':>3} {'agent-steps/s':>14} {'x MLP':>7} {'peak GB':>8}")
+    for n in args.agents:
+        cells = {m: _subprocess_cell(m, n, args) for m in args.methods}
+        reference = cells.get("sb3-mlp", {}).get("agent_steps_per_s")
+        for m, c in cells.items():
+            ratio = c["agent_steps_per_s"] / reference if reference else float("nan")
+            print(f"{m:<10} {n:>3} {c['agent_steps_per_s']:>14,.0f} {ratio:>7.3f} {c['peak_gb']:>8.2f}", flush=True)
+    for n in args.memory_agents:
+        for m in [m for m in args.methods if m != "hepn-wide"]:
+            c = _subprocess_cell(m, n, args)
+            print(f"{m:<10} {n:>3} {c['agent_steps_per_s']:>14,.0f} {'':>7} {c['peak_gb']:>8.2f}", flush=True)
+    for m in args.methods:
+        print(f"  {m}: {METHODS[m]}")
+
+
+if __name__ == "__main__":
+    main()
