@@ -1,0 +1,177 @@
+"""HEPNPolicy inside SB3: the symmetry contract on real observation rows, decentralisation,
+save/load, and that HEPN-PPO learns Rendezvous."""
+
+import numpy as np
+import pytest
+import torch
+
+from envs import make_parallel_env
+from sb3_hepn import HEPNPPO, CentralisedCriticWrapper, make_vec_env
+from sb3_hepn.policies import HEPNPolicy
+from sb3_hepn.symmetry import random_orthogonal, transform_observation
+
+SMALL = dict(hidden_dim=16, message_dim=8, n_clusters=2)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _rows(task, n_agents=4, steps=3, seed=0, **env_kwargs):
+    venv = make_vec_env(task, 2, dict(n_agents=n_agents, **env_kwargs), seed=seed)
+    rng = np.random.default_rng(seed)
+    obs = venv.reset()
+    for _ in range(steps):
+        obs, *_ = venv.step(rng.uniform(-1, 1, (venv.num_envs, 2)).astype(np.float32))
+    return venv, torch.as_tensor(obs)
+
+
+def _model(venv, **kwargs):
+    return HEPNPPO("HEPNPolicy", venv, n_steps=8, seed=0, policy_kwargs=dict(layout=venv.layout, **SMALL, **kwargs))
+
+
+def _bigger_coordinate_updates(policy, gain=0.5):
+    """Untrained phi_x are ~1e-3: make the coordinate updates large, so that they are tested."""
+    for name, p in policy.named_parameters():
+        if "phi_x.2.weight" in name:
+            torch.nn.init.normal_(p, std=gain)
+
+
+def _outputs(policy, obs):
+    """Actor mean, value, log-std and both partition losses of one forward with gradients."""
+    layout = policy.layout
+    mean = policy.actor(obs[:, layout.actor_slice])
+    value = policy.critic(obs[:, layout.critic_slice])
+    return mean, value, policy.log_std.clone(), policy.actor.last_auxiliary_loss, policy.critic.last_auxiliary_loss
+
+
+def _check_symmetry(policy, obs, q, t, rtol):
+    mean, value, log_std, part_a, part_c = _outputs(policy, obs)
+    mean2, value2, log_std2, part_a2, part_c2 = _outputs(policy, transform_observation(obs, policy.layout, q, t))
+    expected = torch.einsum("bij,bj->bi", q.to(obs.dtype).expand(len(obs), 2, 2), mean)
+    rel = (mean2 - expected).norm() / expected.norm()
+    assert rel < rtol, f"actor mean not equivariant: relative error {rel:.2e}"
+    assert ((value2 - value).abs().max() / value.abs().max()) < rtol
+    assert torch.equal(log_std2, log_std)
+    assert torch.isclose(part_a2, part_a, rtol=rtol) and torch.isclose(part_c2, part_c, rtol=rtol)
+    return rel.item()
+
+
+@pytest.mark.parametrize("task", ["rendezvous", "pursuit", "resource_collection"])
+@pytest.mark.parametrize("reflect", [False, True])
+def test_actor_equivariant_value_invariant_untrained(task, reflect):
+    venv, obs = _rows(task, visual_range=0.8)
+    policy = _model(venv).policy
+    _bigger_coordinate_updates(policy)
+    g = torch.Generator().manual_seed(1)
+    q = random_orthogonal(1, g, reflections=False)[0]
+    if reflect:
+        q = q @ torch.diag(torch.tensor([1.0, -1.0]))
+    t = torch.randn(2, generator=g) * 3
+    policy64 = _model(venv).policy.double()
+    policy64.load_state_dict(policy.state_dict())
+    error64 = _check_symmetry(policy64, obs.double(), q.double(), t.double(), rtol=1e-9)
+    error32 = _check_symmetry(policy, obs, q, t, rtol=1e-4)
+    assert error64 < 1e-9 and error32 < 1e-4
+    # float32 agrees with float64 on the untransformed rows too
+    mean32 = policy.actor(obs[:, venv.layout.actor_slice]).double()
+    mean64 = policy64.actor(obs.double()[:, venv.layout.actor_slice])
+    assert ((mean32 - mean64).norm() / mean64.norm()) < 1e-4
+
+
+def test_symmetry_holds_after_training_and_per_row_transforms():
+    venv, obs = _rows("pursuit", visual_range=0.8)
+    model = _model(venv)
+    model.learn(2 * 8 * venv.num_envs)  # two updates
+    policy = model.policy
+    q = random_orthogonal(len(obs), torch.Generator().manual_seed(3))  # rotations and reflections mixed
+    mean, value, *_ = _outputs(policy, obs)
+    mean2, value2, *_ = _outputs(policy, transform_observation(obs, policy.layout, q, torch.randn(len(obs), 2)))
+    np.testing.assert_allclose(mean2.detach(), torch.einsum("bij,bj->bi", q, mean).detach(), atol=1e-5)
+    np.testing.assert_allclose(value2.detach(), value.detach(), rtol=1e-5, atol=1e-4)
+
+
+def test_permuting_other_slots_changes_nothing():
+    venv, obs = _rows("resource_collection", n_agents=4)
+    policy = _model(venv).policy
+    _bigger_coordinate_updates(policy)
+    layout = venv.layout
+    for part, sl in ((layout.actor, layout.actor_slice), (layout.critic, layout.critic_slice)):
+        permuted = obs.clone()
+        ego, slots = part.split(obs[:, sl])
+        perm = torch.randperm(part.n_slots, generator=torch.Generator().manual_seed(0))
+        permuted[:, sl] = torch.cat([ego, slots[:, perm].flatten(1)], dim=1)
+        a, v, *_ = _outputs(policy, obs)
+        a2, v2, *_ = _outputs(policy, permuted)
+        torch.testing.assert_close(a2, a, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(v2, v, rtol=1e-5, atol=1e-5)
+
+
+def test_agent_outside_visual_range_does_not_move_the_ego_action():
+    env = CentralisedCriticWrapper(make_parallel_env("rendezvous", n_agents=4, visual_range=1.0))
+    venv = make_vec_env("rendezvous", 1, dict(n_agents=4, visual_range=1.0))
+    policy = _model(venv).policy
+    _bigger_coordinate_updates(policy)
+    start = dict(agent_positions=np.array([[0.0, 0.0], [0.6, 0.1], [4.0, 4.0], [-0.3, 0.5]]),
+                 agent_velocities=np.array([[0.2, 0.1], [0.0, 0.3], [0.5, -0.5], [0.1, 0.0]]))
+    # agent 2 moves to (-0.6, 1.3): still out of agent 0's range, inside agent 3's
+    moved = dict(start, agent_positions=start["agent_positions"] + [[0, 0], [0, 0], [-4.6, -2.7], [0, 0]],
+                 agent_velocities=start["agent_velocities"] + [[0, 0], [0, 0], [-0.9, 0.4], [0, 0]])
+    actions = []
+    for options in (start, moved):
+        obs, _ = env.reset(seed=0, options=options)
+        rows = torch.as_tensor(np.stack(list(obs.values())))
+        with torch.no_grad():
+            actions.append(policy.actor(rows[:, venv.layout.actor_slice]))
+    assert torch.equal(actions[0][0], actions[1][0])  # bit for bit: the ego never saw agent 2
+    assert not torch.allclose(actions[0][3], actions[1][3])  # agent 3, who now sees it, reacts
+
+
+def test_save_load_round_trip_is_exact(tmp_path):
+    venv, obs = _rows("pursuit")
+    model = _model(venv)
+    model.learn(2 * 8 * venv.num_envs)
+    model.save(tmp_path / "model.zip")
+    loaded = HEPNPPO.load(tmp_path / "model.zip", env=venv)
+    assert isinstance(loaded.policy, HEPNPolicy) and loaded.policy.hidden_dim == SMALL["hidden_dim"]
+    np.testing.assert_array_equal(model.predict(obs.numpy(), deterministic=True)[0],
+                                  loaded.predict(obs.numpy(), deterministic=True)[0])
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.policy.predict_values(obs), model.policy.predict_values(obs), rtol=0, atol=0)
+    for name, buffer in model.policy.value_norm.state_dict().items():
+        assert torch.equal(buffer, loaded.policy.value_norm.state_dict()[name])
+    for opt in ("optimizer", "critic_optimizer"):
+        original, restored = getattr(model.policy, opt).state_dict(), getattr(loaded.policy, opt).state_dict()
+        for key, state in original["state"].items():
+            assert torch.equal(state["exp_avg"], restored["state"][key]["exp_avg"])
+    loaded.learn(8 * venv.num_envs, reset_num_timesteps=False)  # and training goes on
+
+
+def _team_return(venv, act, episodes_per_copy=1):
+    obs = venv.reset()
+    returns = []
+    while len(returns) < episodes_per_copy * venv.n_copies:
+        obs, _, _, infos = venv.step(act(obs))
+        returns += [info["episode"]["r"] for info in infos if "episode" in info]
+    return float(np.mean(returns))
+
+
+@pytest.mark.slow
+def test_hepn_ppo_learns_rendezvous():
+    env_kwargs = dict(n_agents=4, max_cycles=50, visual_range=1.5)
+    venv = make_vec_env("rendezvous", 4, env_kwargs, seed=0)
+    eval_env = make_vec_env("rendezvous", 4, env_kwargs, seed=1000)
+    model = HEPNPPO("HEPNPolicy", venv, n_steps=50, seed=0, learning_rate=1e-3, critic_learning_rate=1e-3,
+                    policy_kwargs=dict(layout=venv.layout))
+    rng = np.random.default_rng(0)
+    random_return = _team_return(eval_env, lambda o: rng.uniform(-1, 1, (len(o), 2)).astype(np.float32), 2)
+    untrained = _team_return(eval_env, lambda o: model.predict(o, deterministic=True)[0], 2)
+    model.learn(24 * 50 * venv.num_envs)
+    trained = _team_return(eval_env, lambda o: model.predict(o, deterministic=True)[0], 2)
+    print(f"team return: random {random_return:.1f}, untrained {untrained:.1f}, trained {trained:.1f}")
+    assert trained > 0.5 * random_return  # returns are negative: at least twice as good
+    assert trained > untrained + 0.4 * abs(untrained)
