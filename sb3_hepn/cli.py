@@ -1,0 +1,137 @@
+"""Command line: ``python -m sb3_hepn train | eval | export`` (also the ``sb3-hepn`` script)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from envs import TASKS
+
+DEFAULT_CONFIG_DIR = Path(__file__).resolve().parents[1] / "zoo_configs"
+
+
+class UsageError(Exception):
+    """A bad command line or config: one line on stderr, exit status 2."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    from sb3_hepn.algos import ALGOS
+
+    parser = argparse.ArgumentParser(prog="sb3_hepn", description="Train, evaluate and export HEPN swarm policies.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    train = sub.add_parser("train", help="train a policy on a task")
+    train.add_argument("--task", required=True, help=f"one of {', '.join(TASKS)}")
+    train.add_argument("--algo", default="hepn", help=f"one of {', '.join(ALGOS)}")
+    train.add_argument("--config", help="RL-Zoo-style yaml (default: zoo_configs/<task>.yml)")
+    train.add_argument("--steps", type=int, help="override n_timesteps (agent-steps)")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--runs", default="runs", help="root of the run directories")
+    train.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
+    train.add_argument("--checkpoint-every", type=int, help="agent-steps between checkpoints (default: 10%% of the run)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    ev = sub.add_parser("eval", help="evaluate a saved model")
+    ev.add_argument("--model", required=True, help="a model.zip (its run's config.yml is read from the same folder)")
+    ev.add_argument("--episodes", type=int, default=20)
+    ev.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
+    ev.add_argument("--gif", help="write the first episode as a GIF")
+    ev.add_argument("--safe", action="store_true", help="never unpickle the zip: rebuild from config.yml, load tensors only")
+    ev.add_argument("--out", help="JSON output (default: eval.json beside the model)")
+    ev.add_argument("--seed", type=int, default=10_000)
+
+    ex = sub.add_parser("export", help="export the actor to ONNX")
+    ex.add_argument("--model", required=True)
+    ex.add_argument("--onnx", required=True, help="output .onnx path")
+    return parser
+
+
+def _run_dir_config(model_path: Path) -> dict:
+    from sb3_hepn.training import read_run_config
+
+    try:
+        return read_run_config(model_path.parent)
+    except FileNotFoundError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def load_model(model_path: Path, safe: bool = False):
+    """Load a run's model: ``HEPNPPO.load`` (unpickles the zip), or ``safe``: rebuild from the
+    run's config with trusted code and read tensors only (``set_parameters``)."""
+    from sb3_hepn.algos import ALGOS
+    from sb3_hepn.config import validate_section
+    from sb3_hepn.training import build_model
+
+    run = _run_dir_config(model_path)
+    task, algo = run["task"], run["algo"]
+    if algo not in ALGOS:
+        raise UsageError(f"{model_path.parent / 'config.yml'}: unknown algo {algo!r}")
+    if not safe:
+        return ALGOS[algo].algorithm.load(model_path, device="cpu"), run
+    section = run["config"][f"{task}_v0"][algo]
+    config = validate_section(section, task, algo, f"{model_path.parent / 'config.yml'}")
+    model = build_model(config, seed=int(run.get("seed", 0)))
+    model.set_parameters(str(model_path), exact_match=True, device="cpu")
+    return model, run
+
+
+def cmd_train(args) -> None:
+    from sb3_hepn.config import load_config
+    from sb3_hepn.training import train
+
+    path = Path(args.config) if args.config else DEFAULT_CONFIG_DIR / f"{args.task}.yml"
+    config = load_config(path, args.task, args.algo)
+    if args.steps is not None:
+        if args.steps < 1:
+            raise UsageError(f"--steps must be >= 1, got {args.steps}")
+        config.n_timesteps = args.steps
+    try:
+        run_dir = train(config, seed=args.seed, runs_root=args.runs, resume=args.resume,
+                        checkpoint_every=args.checkpoint_every, progress_bar=not args.no_progress)
+    except (FileExistsError, FileNotFoundError) as exc:
+        raise UsageError(str(exc)) from None
+    print(f"saved {run_dir / 'model.zip'}")
+
+
+def cmd_eval(args) -> None:
+    from sb3_hepn.evaluate import evaluate, write_json
+
+    model_path = Path(args.model)
+    if not model_path.is_file():
+        raise UsageError(f"{model_path}: model not found")
+    model, run = load_model(model_path, safe=args.safe)
+    summary = evaluate(model, run["task"], run.get("env_kwargs"), episodes=args.episodes,
+                       deterministic=not args.stochastic, seed=args.seed, gif=args.gif)
+    summary.update(model=str(model_path), algo=run["algo"], safe=args.safe)
+    out = Path(args.out) if args.out else model_path.parent / "eval.json"
+    write_json(summary, out)
+    for key, value in summary.items():
+        print(f"{key:>32}: {value}")
+    print(f"wrote {out}")
+
+
+def cmd_export(args) -> None:
+    from sb3_hepn.export import check_onnx, export_actor_onnx
+
+    model_path = Path(args.model)
+    if not model_path.is_file():
+        raise UsageError(f"{model_path}: model not found")
+    model, _ = load_model(model_path, safe=True)
+    path = export_actor_onnx(model, args.onnx)
+    error = check_onnx(path, model.policy)
+    print(f"wrote {path} (onnxruntime matches torch: max abs error {error:.2e})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sb3_hepn.config import ConfigError
+
+    args = _parser().parse_args(argv)
+    try:
+        {"train": cmd_train, "eval": cmd_eval, "export": cmd_export}[args.command](args)
+    except (ConfigError, UsageError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
