@@ -1,0 +1,198 @@
+"""End to end: the commands a user runs, on a tiny budget."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_hepn import HEPNPPO
+from sb3_hepn.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {
+    "n_timesteps": 384,
+    "policy": "HEPNPolicy",
+    "n_envs": 2,
+    "env_kwargs": {"n_agents": 3, "max_cycles": 32},
+    "policy_kwargs": {"hidden_dim": 16, "message_dim": 8, "n_clusters": 2},
+    "n_steps": 32,
+    "n_epochs": 2,
+    "learning_rate": "lin_5e-4",
+}
+
+
+def _config(tmp_path, task="rendezvous", algo="hepn", **changes):
+    section = {**TINY, **changes}
+    section = {k: v for k, v in section.items() if v is not None}
+    path = tmp_path / f"{task}.yml"
+    path.write_text(yaml.safe_dump({f"{task}_v0": {algo: section}}))
+    return path
+
+
+def _cli(*args, cwd=ROOT, timeout=300, env=None):
+    return subprocess.run([sys.executable, "-m", "sb3_hepn", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+
+
+def test_train_eval_safe_eval_and_load(tmp_path):
+    config = _config(tmp_path)
+    assert main(["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]) == 0
+    run = tmp_path / "runs" / "rendezvous" / "hepn_seed0"
+    for name in ("config.yml", "model.zip", "returns.csv", "learning_curve.png"):
+        assert (run / name).is_file(), name
+    assert list((run / "checkpoints").glob("ckpt_*.zip")) and list((run / "tb").rglob("events.out.tfevents.*"))
+    rows = (run / "returns.csv").read_text().splitlines()
+    assert rows[0] == "agent_steps,env_steps,team_return,length" and len(rows) == 1 + 384 // (3 * 32)
+
+    # the documented call: SB3's load on our class
+    model = HEPNPPO.load(run / "model.zip")
+    assert model.num_timesteps == 384 and model.policy.hidden_dim == 16
+
+    assert main(["eval", "--model", str(run / "model.zip"), "--episodes", "2", "--gif", str(tmp_path / "r.gif")]) == 0
+    summary = json.loads((run / "eval.json").read_text())
+    assert summary["episodes"] == 2 and summary["team_return_mean"] < 0
+    assert "final_mean_pairwise_distance_mean" in summary and (tmp_path / "r.gif").stat().st_size > 1000
+    assert main(["eval", "--model", str(run / "model.zip"), "--episodes", "2", "--safe", "--out", str(tmp_path / "s.json")]) == 0
+    safe = json.loads((tmp_path / "s.json").read_text())
+    assert safe["team_return_mean"] == summary["team_return_mean"]  # same weights, same episodes
+    assert main(["eval", "--model", str(run / "model.zip"), "--episodes", "2", "--stochastic", "--out", str(tmp_path / "st.json")]) == 0
+    assert json.loads((tmp_path / "st.json").read_text())["team_return_mean"] != summary["team_return_mean"]
+
+
+@pytest.mark.parametrize("task,metrics", [("pursuit", ["capture_rate", "min_prey_distance_mean", "final_prey_distance_mean"]),
+                                          ("resource_collection", ["final_balance_mean", "collisions_mean"])])
+def test_mlp_train_and_task_metrics(tmp_path, task, metrics):
+    config = _config(tmp_path, task=task, algo="mlp", policy="MlpPolicy", policy_kwargs={"net_arch": [32]})
+    args = ["--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
+    assert main(["train", "--task", task, "--algo", "mlp", *args]) == 0
+    model_path = tmp_path / "runs" / task / "mlp_seed0" / "model.zip"
+    assert main(["eval", "--model", str(model_path), "--episodes", "2"]) == 0
+    summary = json.loads((model_path.parent / "eval.json").read_text())
+    assert all(key in summary for key in metrics)
+
+
+def test_kill_mid_run_then_resume(tmp_path):
+    config = _config(tmp_path, n_timesteps=1920)
+    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"),
+            "--checkpoint-every", "192", "--no-progress"]
+    proc = subprocess.Popen([sys.executable, "-m", "sb3_hepn", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    ckpts = tmp_path / "runs" / "rendezvous" / "hepn_seed0" / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and len(list(ckpts.glob("ckpt_*.zip"))) < 2:
+        time.sleep(0.2)
+    proc.kill()  # SIGKILL: no chance to clean up
+    proc.wait()
+    saved = sorted(int(p.stem.split("_")[1]) for p in ckpts.glob("ckpt_*.zip"))
+    assert saved and saved[-1] < 1920, "the run should have been killed mid-way"
+    before = HEPNPPO.load(ckpts / f"ckpt_{saved[-1]}.zip")
+
+    result = _cli(*args, "--resume")
+    assert result.returncode == 0, result.stderr
+    final = HEPNPPO.load(ckpts.parent / "model.zip")
+    assert final.num_timesteps == 1920
+    # the schedules continued from where the checkpoint was, not from the start
+    assert final._current_progress_remaining < before._current_progress_remaining
+    steps = [int(r.split(",")[0]) for r in (ckpts.parent / "returns.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(steps) and steps[-1] == 1920
+    assert before.policy.value_norm.running_mean.item() != 0.0  # ValueNorm statistics were in the checkpoint
+
+
+def test_ctrl_c_saves_a_checkpoint(tmp_path):
+    config = _config(tmp_path, n_timesteps=10**6)
+    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
+    proc = subprocess.Popen([sys.executable, "-m", "sb3_hepn", *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    csv_path = tmp_path / "runs" / "rendezvous" / "hepn_seed0" / "returns.csv"
+    deadline = time.time() + 240
+    while time.time() < deadline and (not csv_path.exists() or len(csv_path.read_text().splitlines()) < 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    assert "interrupted: saved" in out
+    ckpts = list(csv_path.parent.glob("checkpoints/ckpt_*.zip"))
+    assert len(ckpts) == 1 and HEPNPPO.load(ckpts[0]).num_timesteps > 0
+
+
+BAD_CONFIGS = [
+    ("unknown key", {"n_epochz": 3}, "unknown key 'n_epochz'"),
+    ("wrong type", {"n_epochs": "five"}, "n_epochs: expected int"),
+    ("bool for int", {"n_steps": True}, "n_steps: expected int"),
+    ("bad schedule", {"learning_rate": "lin_fast"}, "learning_rate: bad schedule"),
+    ("negative schedule", {"learning_rate": "lin_-1"}, "learning_rate"),
+    ("schedule type", {"clip_range": [0.2]}, "clip_range: expected a number"),
+    ("missing n_timesteps", {"n_timesteps": None}, "missing required key 'n_timesteps'"),
+    ("bad n_timesteps", {"n_timesteps": 0}, "n_timesteps"),
+    ("unknown policy", {"policy": "CnnPolicy"}, "policy: unknown policy 'CnnPolicy'"),
+    ("bad n_envs", {"n_envs": 0}, "n_envs"),
+    ("env_kwargs not a mapping", {"env_kwargs": [1, 2]}, "env_kwargs: expected a mapping"),
+    ("unknown env kwarg", {"env_kwargs": {"n_agentz": 3}}, "env_kwargs: unknown key 'n_agentz'"),
+    ("bad env value", {"env_kwargs": {"n_agents": 0}}, "n_agents must be"),
+    ("unknown policy kwarg", {"policy_kwargs": {"hiden_dim": 3}}, "policy_kwargs: unknown key 'hiden_dim'"),
+    ("policy kwarg type", {"policy_kwargs": {"hidden_dim": "big"}}, "policy_kwargs.hidden_dim: expected int"),
+    ("layout in config", {"policy_kwargs": {"layout": 1}}, "policy_kwargs: unknown key 'layout'"),
+    ("normalize", {"normalize": True}, "normalize"),
+    ("reserved key", {"seed": 3}, "unknown key 'seed'"),
+]
+
+
+@pytest.mark.parametrize("name,change,message", BAD_CONFIGS, ids=[c[0] for c in BAD_CONFIGS])
+def test_malformed_config_is_one_line_exit_2(tmp_path, capsys, name, change, message):
+    config = _config(tmp_path, **change)
+    code = main(["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and message in err and str(config) in err, err
+
+
+@pytest.mark.parametrize(
+    "text,args,message",
+    [
+        ("rendezvous_v0: {hepn: {n_timesteps: 10}}", ["--task", "soccer"], "unknown task 'soccer'"),
+        ("rendezvous_v0: {hepn: {n_timesteps: 10}}", ["--task", "rendezvous", "--algo", "dqn"], "unknown algo 'dqn'"),
+        ("rendezvous_v0: {hepn: [1, 2", ["--task", "rendezvous"], "not valid yaml"),
+        ("- 1\n- 2\n", ["--task", "rendezvous"], "expected a mapping"),
+        ("pursuit_v0: {hepn: {n_timesteps: 10}}", ["--task", "rendezvous"], "no section for 'rendezvous_v0'"),
+        ("rendezvous_v1: {hepn: {n_timesteps: 10}}", ["--task", "rendezvous"], "unknown env id 'rendezvous_v1'"),
+        ("rendezvous_v0: {hepn: {n_timesteps: 10}, sac: {}}", ["--task", "rendezvous"], "unknown algo section 'sac'"),
+        ("rendezvous_v0: {mlp: {n_timesteps: 10}}", ["--task", "rendezvous"], "no mapping for algo 'hepn'"),
+    ],
+)
+def test_malformed_files_and_names(tmp_path, capsys, text, args, message):
+    path = tmp_path / "c.yml"
+    path.write_text(text)
+    assert main(["train", *args, "--config", str(path), "--runs", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+
+
+def test_missing_config_file_and_model(tmp_path, capsys):
+    assert main(["train", "--task", "rendezvous", "--config", str(tmp_path / "none.yml")]) == 2
+    assert "config file not found" in capsys.readouterr().err
+    assert main(["eval", "--model", str(tmp_path / "none.zip")]) == 2
+    assert "model not found" in capsys.readouterr().err
+
+
+def test_cli_subprocess_has_no_traceback(tmp_path):
+    result = _cli("train", "--task", "rendezvous", "--config", str(_config(tmp_path, n_epochz=1)))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert result.stderr.strip().startswith("error:") and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_shipped_configs_are_valid():
+    from sb3_hepn.algos import ALGOS
+    from sb3_hepn.config import load_config
+
+    for task in ("rendezvous", "pursuit", "resource_collection"):
+        for algo in ALGOS:
+            config = load_config(ROOT / "zoo_configs" / f"{task}.yml", task, algo)
+            assert config.n_timesteps >= 1e5 and config.algo_kwargs["n_epochs"] == 5
+            assert np.isclose(config.algo_kwargs["gamma"], 0.99)
