@@ -19,6 +19,11 @@ _EXPORTS = {
     "HEPNPPO": "sb3_hepn.ppo",
     "HEPNPolicy": "sb3_hepn.policies",
     "MAPPOPolicy": "sb3_hepn.policies",
+    "MAPPOMlpPolicy": "sb3_hepn.policies",
+    "EGNNPolicy": "sb3_hepn.baselines",
+    "GNNPolicy": "sb3_hepn.baselines",
+    "ESPPolicy": "sb3_hepn.baselines",
+    "Controller": "sb3_hepn.export",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -27,4 +27,9 @@ class AlgoSpec:
 ALGOS: dict[str, AlgoSpec] = {
     "hepn": AlgoSpec(HEPNPPO, "HEPNPolicy", description="HEPN actor and critic, partition loss"),
     "mlp": AlgoSpec(HEPNPPO, "MlpPolicy", description="MAPPO's MLP actor and critic (not equivariant)"),
+    "egnn": AlgoSpec(HEPNPPO, "EGNNPolicy", description="flat EGN actor and critic: HEPN without the hierarchy"),
+    "gnn": AlgoSpec(HEPNPPO, "GNNPolicy", description="message-passing GNN on raw coordinates (not equivariant)"),
+    "esp": AlgoSpec(HEPNPPO, "ESPPolicy", description="MLP with O(2) augmentation and a consistency loss (ESP)"),
+    "hepn-nopart": AlgoSpec(HEPNPPO, "HEPNPolicy", fixed={"partition_coef": 0.0},
+                            description="HEPN without the partition loss"),
 }

@@ -209,6 +209,8 @@ def validate_section(section: dict[str, Any], task: str, algo: str, where: str, 
             continue
         if key not in algo_params or key in RESERVED_KEYS:
             raise ConfigError(f"{where}: unknown key {key!r}")
+        if key in spec.fixed:
+            raise ConfigError(f"{where}.{key}: fixed to {spec.fixed[key]!r} by the method {algo!r}")
         if key in SCHEDULE_KEYS:
             algo_kwargs[key] = parse_schedule(value, f"{where}.{key}")
         else:
