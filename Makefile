@@ -10,6 +10,10 @@ SEED ?= 0
 STEPS ?=
 PYTEST_ARGS ?=
 
+MODEL ?=
+EPISODES ?= 20
+BENCH_ARGS ?= --steps 50000 --seeds 0 1 2
+
 .PHONY: install test train eval bench clean
 
 install: $(STAMP)
@@ -18,7 +22,7 @@ $(STAMP): setup.cfg pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,ray]'
 	touch $(STAMP)
 
 test: $(STAMP)
@@ -27,8 +31,12 @@ test: $(STAMP)
 train: $(STAMP)
 	$(PY) -m sb3_hepn train --task $(TASK) --algo $(ALGO) --seed $(SEED) $(if $(STEPS),--steps $(STEPS),)
 
+eval: $(STAMP)
+	@test -n "$(MODEL)" || (echo "usage: make eval MODEL=runs/<task>/<algo>_seed<k>/model.zip [EPISODES=20]" && exit 2)
+	$(PY) -m sb3_hepn eval --model $(MODEL) --episodes $(EPISODES)
+
 bench: $(STAMP)
-	$(PY) -m benchmarks.env_throughput
+	$(PY) -m benchmarks.learning $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -17,10 +17,16 @@ import subprocess
 import sys
 import time
 
+#: method -> (HEPNPPO policy alias or None for SB3's PPO, policy kwargs, description)
 METHODS = {
-    "sb3-mlp": "SB3 PPO MlpPolicy (reference)",
-    "hepn": "HEPN-PPO, HEPNPolicy defaults",
-    "hepn-wide": "HEPN-PPO, hidden 128 / messages 128 / 2 EGN layers",
+    "sb3-mlp": (None, {}, "SB3 PPO MlpPolicy (reference)"),
+    "mlp": ("MlpPolicy", {}, "HEPN-PPO trainer, MAPPO MLP 128x128"),
+    "hepn": ("HEPNPolicy", {}, "HEPN-PPO, HEPNPolicy defaults (hidden 64, messages 16, 1+1 EGN layers)"),
+    "hepn-wide": ("HEPNPolicy", dict(hidden_dim=128, message_dim=128, n_layers=2),
+                  "HEPN-PPO, Table-1 width: hidden 128, messages 128, 2+1 EGN layers"),
+    "egnn": ("EGNNPolicy", {}, "flat EGNN (2 layers)"),
+    "gnn": ("GNNPolicy", {}, "GNN on raw coordinates (2 layers)"),
+    "esp": ("ESPPolicy", {}, "MLP with O(2) augmentation + consistency loss"),
 }
 
 
@@ -33,16 +39,19 @@ def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int |
     torch.set_num_threads(2)
     venv = make_vec_env("rendezvous", copies, dict(n_agents=n_agents), seed=0)
     rows = 200 * venv.num_envs
-    if method == "sb3-mlp":
+    alias, extra, _ = METHODS[method]
+    if alias is None:
         model = PPO("MlpPolicy", venv, n_steps=200, batch_size=rows, n_epochs=5, seed=0)
     else:
-        extra = dict(hidden_dim=128, message_dim=128, n_layers=2) if method == "hepn-wide" else {}
-        model = HEPNPPO("HEPNPolicy", venv, n_steps=200, gradient_chunk_size=chunk, seed=0,
+        model = HEPNPPO(alias, venv, n_steps=200, gradient_chunk_size=chunk, seed=0,
                         policy_kwargs=dict(layout=venv.layout, **extra))
-    model.learn(rows)  # warm-up: allocations, numba, first update
     start = time.perf_counter()
-    model.learn(updates * rows, reset_num_timesteps=False)
+    model.learn(rows)  # warm-up: allocations, numba, first update
+    if updates > 0:
+        start = time.perf_counter()
+        model.learn(updates * rows, reset_num_timesteps=False)
     seconds = time.perf_counter() - start
+    updates = max(updates, 1)
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
     return {"method": method, "N": n_agents, "agent_steps_per_s": updates * rows / seconds, "peak_gb": peak_gb}
 
@@ -60,7 +69,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--agents", type=int, nargs="+", default=[4, 8, 16])
     parser.add_argument("--memory-agents", type=int, nargs="*", default=[32], help="N for the peak-memory row")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--methods", nargs="+", default=[m for m in METHODS if m != "hepn-wide"], choices=list(METHODS))
     parser.add_argument("--copies", type=int, default=4)
     parser.add_argument("--updates", type=int, default=1)
     parser.add_argument("--chunk", type=int, default=2048, help="HEPN gradient_chunk_size (rows)")
@@ -80,10 +89,11 @@ def main() -> None:
             print(f"{m:<10} {n:>3} {c['agent_steps_per_s']:>14,.0f} {ratio:>7.3f} {c['peak_gb']:>8.2f}", flush=True)
     for n in args.memory_agents:
         for m in [m for m in args.methods if m != "hepn-wide"]:
-            c = _subprocess_cell(m, n, args)
+            c = _subprocess_cell(m, n, argparse.Namespace(**{**vars(args), "updates": 0}))
             print(f"{m:<10} {n:>3} {c['agent_steps_per_s']:>14,.0f} {'':>7} {c['peak_gb']:>8.2f}", flush=True)
+    print("memory rows (N in --memory-agents) time a single first update, warm-up included")
     for m in args.methods:
-        print(f"  {m}: {METHODS[m]}")
+        print(f"  {m}: {METHODS[m][2]}")
 
 
 if __name__ == "__main__":

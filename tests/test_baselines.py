@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -17,14 +16,6 @@ from sb3_hepn.nn.egn import EGNLayer
 from sb3_hepn.policies import MAPPOPolicy
 from sb3_hepn.ppo import HEPNPPO
 from sb3_hepn.symmetry import random_orthogonal, transform_observation
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 # ---------------------------------------------------------------- helpers

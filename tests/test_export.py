@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +26,6 @@ POLICY_KWARGS = {
     "HEPNPolicy": dict(hidden_dim=16, message_dim=8),
     "MlpPolicy": dict(net_arch=[16, 16]),
 }
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 def _perturb(module: th.nn.Module, scale: float, seed: int) -> None:

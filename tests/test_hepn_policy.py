@@ -13,14 +13,6 @@ from sb3_hepn.symmetry import random_orthogonal, transform_observation
 SMALL = dict(hidden_dim=16, message_dim=8, n_clusters=2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def _rows(task, n_agents=4, steps=3, seed=0, **env_kwargs):
     venv = make_vec_env(task, 2, dict(n_agents=n_agents, **env_kwargs), seed=seed)
     rng = np.random.default_rng(seed)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -20,15 +19,6 @@ from torch import nn
 from envs.layout import GraphLayout, ObservationLayout
 from sb3_hepn.policies import MAPPOMlpPolicy, MAPPOPolicy
 from sb3_hepn.ppo import HEPNPPO
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    """Small networks: one thread is faster, and much faster on a busy machine."""
-    threads = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(threads)
 
 
 LAYOUT = ObservationLayout(actor=GraphLayout(slot_types=("agent",) * 2), critic=GraphLayout(slot_types=("agent",) * 3))

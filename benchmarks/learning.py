@@ -1,0 +1,274 @@
+"""Learning benchmark: tasks x methods x seeds in the same harness, on one machine or on Ray.
+
+Each grid cell trains one method on one task with one seed (the method's section of
+``zoo_configs/<task>.yml``, with the budget, team size and visual range given here), then
+evaluates it deterministically:
+
+- ``in_dist``: on the start distribution it was trained on;
+- ``mirrored``: with ``--half-plane``, training starts every team in the half-plane at angle 0
+  and this evaluates the mirrored half (angle pi), which training never saw;
+- ``transfer``: graph methods only, the trained weights on a team of ``--transfer-agents``.
+
+A finished cell is stored as ``<out>/cells/<task>__<method>__seed<k>.json`` and never rerun;
+a cell whose worker dies is retried (``--retries``). ``--backend ray`` submits each cell as a
+Ray task (to the cluster at ``RAY_ADDRESS`` if set, else a local Ray instance).
+
+Outputs: ``learning.csv`` (every episode of every run), ``learning.md`` (per task and method:
+final team return mean and std over seeds, env steps to reach the MLP's final mean return,
+and the generalisation columns) and ``learning_<task>.png`` (mean curves, shaded spread).
+
+Run: ``python -m benchmarks.learning --steps 50000 --seeds 0 1 2`` (``make bench``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("rendezvous", "pursuit", "resource_collection")
+METHODS = ("mlp", "esp", "gnn", "egnn", "hepn-nopart", "hepn")
+GRAPH_METHODS = ("gnn", "egnn", "hepn-nopart", "hepn")
+
+
+def cell_name(task: str, method: str, seed: int) -> str:
+    return f"{task}__{method}__seed{seed}"
+
+
+def shrink(config) -> None:
+    """The smoke setting: tiny networks and rollouts, so that a cell takes seconds (CI)."""
+    config.n_envs = 2
+    config.algo_kwargs.update(n_steps=32, n_epochs=1)
+    config.env_kwargs["max_cycles"] = 32
+    if "hidden_dim" in config.policy_kwargs:
+        config.policy_kwargs.update(hidden_dim=8, message_dim=4)
+    else:
+        config.policy_kwargs["net_arch"] = [16]
+
+
+def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
+    """Train and evaluate one grid cell (runs in a worker process or a Ray task)."""
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_hepn.config import load_config
+    from sb3_hepn.evaluate import evaluate
+    from sb3_hepn.training import build_model
+
+    torch.set_num_threads(cell.get("threads", 1))
+    task, method, seed = cell["task"], cell["method"], cell["seed"]
+    config = load_config(ROOT / "zoo_configs" / f"{task}.yml", task, method)
+    config.n_timesteps = cell["steps"]
+    config.env_kwargs.update(n_agents=cell["n_agents"], visual_range=cell["visual_range"])
+    if cell["half_plane"]:
+        config.env_kwargs.update(spawn="half_plane", spawn_angle=0.0)
+    if cell.get("smoke"):
+        shrink(config)
+
+    episodes: list[tuple[int, float]] = []
+
+    class Episodes(BaseCallback):
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "episode" in info:
+                    episodes.append((self.num_timesteps // cell["n_agents"], info["episode"]["r"]))
+            return True
+
+    start = time.perf_counter()
+    model = build_model(config, seed)
+    model.learn(config.n_timesteps, callback=Episodes())
+    train_seconds = time.perf_counter() - start
+    n_eval = cell["eval_episodes"]
+    result = {**cell, "episodes": episodes, "train_seconds": train_seconds,
+              "in_dist": evaluate(model, task, config.env_kwargs, episodes=n_eval, seed=10_000 + seed)}
+    if cell["half_plane"]:
+        mirrored = dict(config.env_kwargs, spawn_angle=math.pi)
+        result["mirrored"] = evaluate(model, task, mirrored, episodes=n_eval, seed=20_000 + seed)
+    if method in GRAPH_METHODS and cell["transfer_agents"]:
+        bigger = dict(config.env_kwargs, n_agents=cell["transfer_agents"])
+        other = load_config(ROOT / "zoo_configs" / f"{task}.yml", task, method)
+        other.env_kwargs = bigger
+        if cell.get("smoke"):
+            shrink(other)
+            other.env_kwargs = bigger
+        transferred = build_model(other, seed)
+        transferred.policy.load_state_dict(model.policy.state_dict())  # graph weights do not depend on N
+        result["transfer"] = evaluate(transferred, task, bigger, episodes=n_eval, seed=30_000 + seed)
+    return result
+
+
+def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload))
+    tmp.replace(path)
+
+
+def run_grid(cells: list[dict[str, Any]], out: Path, backend: str, workers: int, retries: int) -> None:
+    cell_dir = out / "cells"
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    todo = [c for c in cells if not (cell_dir / f"{cell_name(c['task'], c['method'], c['seed'])}.json").exists()]
+    print(f"{len(cells) - len(todo)} cells done, {len(todo)} to run on {backend}", flush=True)
+    if not todo:
+        return
+    if backend == "ray":
+        _run_ray(todo, cell_dir, retries)
+    else:
+        _run_local(todo, cell_dir, workers, retries)
+
+
+def _store(cell_dir: Path, result: dict[str, Any]) -> None:
+    name = cell_name(result["task"], result["method"], result["seed"])
+    _write_atomic(cell_dir / f"{name}.json", result)
+    print(f"done {name}: in-dist return {result['in_dist']['team_return_mean']:.1f} "
+          f"({result['train_seconds']:.0f} s)", flush=True)
+
+
+def _run_local(todo: list[dict], cell_dir: Path, workers: int, retries: int) -> None:
+    attempts = {cell_name(c["task"], c["method"], c["seed"]): 0 for c in todo}
+    pending = list(todo)
+    while pending:
+        lost = []
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {pool.submit(run_cell, c): c for c in pending}
+            for future in as_completed(futures):
+                cell = futures[future]
+                try:
+                    _store(cell_dir, future.result())
+                except BrokenProcessPool:
+                    lost.append(cell)  # the worker died (killed, out of memory): retry the cell
+        for cell in lost:
+            name = cell_name(cell["task"], cell["method"], cell["seed"])
+            attempts[name] += 1
+            if attempts[name] > retries:
+                raise RuntimeError(f"cell {name} failed {attempts[name]} times")
+        pending = lost
+
+
+def _run_ray(todo: list[dict], cell_dir: Path, retries: int) -> None:
+    import ray
+
+    if not ray.is_initialized():
+        address = os.environ.get("RAY_ADDRESS")
+        ray.init(address=address) if address else ray.init(num_cpus=os.cpu_count(), include_dashboard=False)
+    remote = ray.remote(num_cpus=1, max_retries=retries)(run_cell)
+    futures = {remote.remote(c): c for c in todo}
+    waiting = list(futures)
+    while waiting:
+        ready, waiting = ray.wait(waiting, num_returns=1)
+        _store(cell_dir, ray.get(ready[0]))
+
+
+# ---------------------------------------------------------------------- reports
+def _curve(episodes: list, grid: np.ndarray, window: int = 10) -> np.ndarray:
+    steps = np.array([e[0] for e in episodes], dtype=float)
+    returns = np.array([e[1] for e in episodes], dtype=float)
+    if len(returns) == 0:
+        return np.full(len(grid), np.nan)
+    smooth = np.array([returns[max(0, i - window + 1) : i + 1].mean() for i in range(len(returns))])
+    return np.interp(grid, steps, smooth, left=np.nan)
+
+
+def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = [json.loads((out / "cells" / f"{cell_name(c['task'], c['method'], c['seed'])}.json").read_text())
+               for c in cells]
+    with (out / "learning.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["task", "method", "seed", "env_steps", "team_return"])
+        for r in results:
+            for steps, ret in r["episodes"]:
+                writer.writerow([r["task"], r["method"], r["seed"], steps, f"{ret:.6g}"])
+    lines = [f"# Learning benchmark\n\n{settings}\n"]
+    for task in dict.fromkeys(r["task"] for r in results):
+        rows = [r for r in results if r["task"] == task]
+        horizon = max(e[0] for r in rows for e in r["episodes"])
+        grid = np.linspace(0, horizon, 100)
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        table = []
+        mlp_final = None
+        by_method = {m: [r for r in rows if r["method"] == m] for m in METHODS if any(r["method"] == m for r in rows)}
+        curves = {m: np.array([_curve(r["episodes"], grid) for r in rs]) for m, rs in by_method.items()}
+        if "mlp" in by_method:
+            mlp_final = np.mean([r["in_dist"]["team_return_mean"] for r in by_method["mlp"]])
+        for method, rs in by_method.items():
+            with warnings.catch_warnings():  # grid points before a run's first episode are NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean, std = np.nanmean(curves[method], 0), np.nanstd(curves[method], 0)
+            ax.plot(grid, mean, label=method)
+            ax.fill_between(grid, mean - std, mean + std, alpha=0.2)
+            finals = [r["in_dist"]["team_return_mean"] for r in rs]
+            reach = "n/a"
+            if mlp_final is not None:
+                hit = np.flatnonzero(mean >= mlp_final)
+                reach = f"{grid[hit[0]]:,.0f}" if len(hit) else "not reached"
+            row = [method, f"{np.mean(finals):.1f} ± {np.std(finals):.1f}", reach]
+            for key in ("mirrored", "transfer"):
+                vals = [r[key]["team_return_mean"] for r in rs if key in r]
+                row.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "n/a")
+            row.append(f"{np.mean([r['train_seconds'] for r in rs]):.0f}")
+            table.append(row)
+        ax.set_title(f"{task}: team return during training (mean ± std over seeds)")
+        ax.set_xlabel("env steps (all copies)")
+        ax.set_ylabel("team return per episode")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / f"learning_{task}.png", dpi=100)
+        plt.close(fig)
+        n_seeds = len({r["seed"] for r in rows})
+        lines.append(f"\n## {task}\n\n{n_seeds} seeds; final = deterministic evaluation after training.\n")
+        lines.append("| method | final team return | env steps to MLP's final | mirrored start | transfer N | train s |")
+        lines.append("|---|---|---|---|---|---|")
+        lines += ["| " + " | ".join(row) + " |" for row in table]
+    text = "\n".join(lines) + "\n"
+    (out / "learning.md").write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--steps", type=int, default=50_000, help="budget per run, in agent-steps")
+    parser.add_argument("--n-agents", type=int, default=4)
+    parser.add_argument("--visual-range", type=float, default=1.0)
+    parser.add_argument("--half-plane", action="store_true", help="train in one half-plane, test the mirrored one")
+    parser.add_argument("--transfer-agents", type=int, default=8, help="team size for the transfer test (0: none)")
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--retries", type=int, default=2)
+    parser.add_argument("--smoke", action="store_true", help="tiny networks and rollouts (a quick end-to-end check)")
+    parser.add_argument("--out", default=str(ROOT / "results"))
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    cells = [dict(task=t, method=m, seed=s, steps=args.steps, n_agents=args.n_agents, visual_range=args.visual_range,
+                  half_plane=args.half_plane, transfer_agents=args.transfer_agents, eval_episodes=args.eval_episodes,
+                  smoke=args.smoke)
+             for t in args.tasks for m in args.methods for s in args.seeds]
+    run_grid(cells, out, args.backend, args.workers, args.retries)
+    settings = (f"N = {args.n_agents} agents, visual range {args.visual_range}, budget {args.steps:,} agent-steps "
+                f"({args.steps // args.n_agents:,} env steps) per run, seeds {args.seeds}, "
+                f"{'half-plane start (angle 0), mirrored test at angle pi' if args.half_plane else 'disc start'}, "
+                f"transfer to N = {args.transfer_agents}. Command: `python -m benchmarks.learning "
+                f"{' '.join(argv) if argv is not None else ' '.join(os.sys.argv[1:])}`")
+    print(report(cells, out, settings))
+
+
+if __name__ == "__main__":
+    main()
