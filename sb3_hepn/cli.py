@@ -95,8 +95,11 @@ def cmd_train(args) -> None:
 
 
 def cmd_eval(args) -> None:
+    import torch
+
     from sb3_hepn.evaluate import evaluate, write_json
 
+    torch.set_num_threads(1)  # batches of N rows: extra threads only add synchronisation
     model_path = Path(args.model)
     if not model_path.is_file():
         raise UsageError(f"{model_path}: model not found")
