@@ -212,11 +212,15 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
             ax.plot(grid, mean, label=method)
             ax.fill_between(grid, mean - std, mean + std, alpha=0.2)
             finals = [r["in_dist"]["team_return_mean"] for r in rs]
-            reach = "n/a"
+            reach = seconds = "n/a"
             if mlp_final is not None:
                 hit = np.flatnonzero(mean >= mlp_final)
-                reach = f"{grid[hit[0]]:,.0f}" if len(hit) else "not reached"
-            row = [method, f"{np.mean(finals):.1f} ± {np.std(finals):.1f}", reach]
+                reach, seconds = "not reached", "-"
+                if len(hit):
+                    # wall-clock: the run's training time scaled by the fraction of its steps
+                    mean_seconds = np.mean([r["train_seconds"] for r in rs])
+                    reach, seconds = f"{grid[hit[0]]:,.0f}", f"{mean_seconds * grid[hit[0]] / horizon:.0f}"
+            row = [method, f"{np.mean(finals):.1f} ± {np.std(finals):.1f}", reach, seconds]
             for key in ("mirrored", "transfer"):
                 vals = [r[key]["team_return_mean"] for r in rs if key in r]
                 row.append(f"{np.mean(vals):.1f} ± {np.std(vals):.1f}" if vals else "n/a")
@@ -231,8 +235,9 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
         plt.close(fig)
         n_seeds = len({r["seed"] for r in rows})
         lines.append(f"\n## {task}\n\n{n_seeds} seeds; final = deterministic evaluation after training.\n")
-        lines.append("| method | final team return | env steps to MLP's final | mirrored start | transfer N | train s |")
-        lines.append("|---|---|---|---|---|---|")
+        lines.append("| method | final team return | env steps to MLP's final | seconds to MLP's final | "
+                     "mirrored start | transfer N | train s |")
+        lines.append("|---|---|---|---|---|---|---|")
         lines += ["| " + " | ".join(row) + " |" for row in table]
     text = "\n".join(lines) + "\n"
     (out / "learning.md").write_text(text)

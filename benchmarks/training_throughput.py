@@ -81,6 +81,11 @@ def main() -> None:
 
     print(f"Rendezvous, {args.copies} copies, n_steps 200, 1 minibatch, 5 epochs; HEPN gradient chunks of {args.chunk} rows")
     print(f"{'method':<10} {'N':>3} {'agent-steps/s':>14} {'x MLP':>7} {'peak GB':>8}")
+    from benchmarks.env_throughput import _rate, vecenv_step
+
+    for n in args.agents + list(args.memory_agents):
+        env_rate = _rate(vecenv_step("rendezvous", n, args.copies), args.copies * n, 1.0)
+        print(f"env only (VecEnv, {args.copies} copies, random actions), N={n}: {env_rate:,.0f} agent-steps/s")
     for n in args.agents:
         cells = {m: _subprocess_cell(m, n, args) for m in args.methods}
         reference = cells.get("sb3-mlp", {}).get("agent_steps_per_s")

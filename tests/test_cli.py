@@ -65,6 +65,18 @@ def test_train_eval_safe_eval_and_load(tmp_path):
     assert main(["eval", "--model", str(run / "model.zip"), "--episodes", "2", "--stochastic", "--out", str(tmp_path / "st.json")]) == 0
     assert json.loads((tmp_path / "st.json").read_text())["team_return_mean"] != summary["team_return_mean"]
 
+    assert main(["export", "--model", str(run / "model.zip"), "--onnx", str(tmp_path / "actor.onnx")]) == 0
+    import onnxruntime
+
+    session = onnxruntime.InferenceSession(str(tmp_path / "actor.onnx"))
+    obs = np.random.default_rng(0).normal(size=(5, model.policy.layout.actor.size)).astype(np.float32)
+    obs[:, 4::model.policy.layout.actor.slot_dim] = 1.0  # every slot present
+    (onnx_action,) = session.run(None, {"observation": obs})
+    import torch
+
+    with torch.no_grad():
+        np.testing.assert_allclose(onnx_action, model.policy.actor(torch.as_tensor(obs)).numpy(), atol=1e-5)
+
 
 @pytest.mark.parametrize("task,metrics", [("pursuit", ["capture_rate", "min_prey_distance_mean", "final_prey_distance_mean"]),
                                           ("resource_collection", ["final_balance_mean", "collisions_mean"])])
