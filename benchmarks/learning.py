@@ -203,8 +203,10 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
         mlp_final = None
         by_method = {m: [r for r in rows if r["method"] == m] for m in METHODS if any(r["method"] == m for r in rows)}
         curves = {m: np.array([_curve(r["episodes"], grid) for r in rs]) for m, rs in by_method.items()}
-        if "mlp" in by_method:
-            mlp_final = np.mean([r["in_dist"]["team_return_mean"] for r in by_method["mlp"]])
+        if "mlp" in by_method:  # the MLP's training return at the end of its curve (same stochastic policy)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mlp_final = float(np.nanmean(curves["mlp"], 0)[-1])
         for method, rs in by_method.items():
             with warnings.catch_warnings():  # grid points before a run's first episode are NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -234,7 +236,10 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
         fig.savefig(out / f"learning_{task}.png", dpi=100)
         plt.close(fig)
         n_seeds = len({r["seed"] for r in rows})
-        lines.append(f"\n## {task}\n\n{n_seeds} seeds; final = deterministic evaluation after training.\n")
+        lines.append(f"\n## {task}\n\n{n_seeds} seeds. Final, mirrored and transfer: deterministic evaluation after "
+                     f"training, mean ± std over seeds. Steps and seconds to the MLP's final: first point where "
+                     f"the method's seed-mean training curve (10-episode moving mean) reaches the MLP's at the end "
+                     f"of its run ({mlp_final if mlp_final is not None else float('nan'):.1f}).\n")
         lines.append("| method | final team return | env steps to MLP's final | seconds to MLP's final | "
                      "mirrored start | transfer N | train s |")
         lines.append("|---|---|---|---|---|---|---|")
