@@ -19,7 +19,9 @@ Three :class:`~sb3_hepn.policies.MAPPOPolicy` subclasses, in the size class of
 All graph policies read the ego-centred graphs of :func:`sb3_hepn.nn.graph.observation_to_graph`
 (node 0 the ego at the origin, so absolute positions never enter), and replace absent nodes'
 ``X`` and ``H`` by 0 on entry, so whatever an absent slot holds has exactly no influence
-(decentralised execution: an agent outside the visual range is an absent slot).
+(decentralised execution: an agent outside the visual range is an absent slot). Their
+critics default to :class:`~sb3_hepn.team_critic.TeamCritic`, as HEPN's (``team_critic=False``:
+the ego-centred global graph of each row).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from torch import Tensor, nn
 from envs.layout import GraphLayout, ObservationLayout
 from sb3_hepn.nn.egn import EGN, channel_pair_products, edge_weights
 from sb3_hepn.nn.graph import Graph, node_feature_dim, observation_to_graph
-from sb3_hepn.policies import MAPPOMlpPolicy, MAPPOPolicy
+from sb3_hepn.policies import MAPPOMlpPolicy, MAPPOPolicy, graph_critic
 from sb3_hepn.symmetry import random_orthogonal, transform_observation
 
 __all__ = [
@@ -55,7 +57,12 @@ _EPS = 1e-8
 
 def _masked_graph(part: Tensor, layout: GraphLayout, use_sin: bool) -> Graph:
     """The graph of ``part`` with absent nodes' ``X``, ``H`` and edges set to exactly 0."""
-    X, H, A, mask = observation_to_graph(part, layout, use_sin)
+    return _mask_graph(observation_to_graph(part, layout, use_sin))
+
+
+def _mask_graph(graph: Graph) -> Graph:
+    """``graph`` with absent nodes' ``X``, ``H`` and edges set to exactly 0."""
+    X, H, A, mask = graph
     zero = th.zeros((), dtype=X.dtype, device=X.device)
     return Graph(th.where(mask[..., None, None], X, zero), th.where(mask[..., None], H, zero),
                  edge_weights(A, mask), mask)
@@ -114,6 +121,11 @@ class EGNNHead(nn.Module):
     :param coord_hidden_dim: hidden width of phi_x (None: ``message_dim``)
     :param coord_init_gain: xavier gain of phi_x's last layer (EGNN: 1e-3)
     :param use_sin: also feed ``sin(theta)`` (SO(2)- instead of O(2)-equivariant)
+    :param team: the head reads :func:`~sb3_hepn.nn.graph.team_graph` graphs (inside a
+        :class:`~sb3_hepn.team_critic.TeamCritic`)
+
+    The readout at node 0 generalises to any node ``i`` (``r_ij = X_j - X_i``, messages
+    ``m_ij``): :meth:`node_values` reads the first R nodes at once.
     """
 
     def __init__(
@@ -127,13 +139,14 @@ class EGNNHead(nn.Module):
         coord_init_gain: float = 1e-3,
         use_sin: bool = False,
         n_channels: int = 2,
+        team: bool = False,
     ) -> None:
         super().__init__()
         if out not in ("action", "value"):
             raise ValueError(f"out must be 'action' or 'value', got {out!r}")
         self.layout, self.out, self.use_sin, self.n_channels = layout, out, use_sin, n_channels
         message_dim = message_dim or hidden_dim
-        in_dim = node_feature_dim(layout, use_sin)
+        in_dim = node_feature_dim(layout, use_sin, team)
         self.norm = nn.LayerNorm(in_dim)
         self.embed = nn.Linear(in_dim, hidden_dim)
         self.egn = EGN(hidden_dim, n_layers, n_channels, coord_init_gain=coord_init_gain,
@@ -162,25 +175,34 @@ class EGNNHead(nn.Module):
 
     def forward(self, part: Tensor) -> Tensor:
         """``(B, layout.size) -> (B, n)`` action mean or ``(B, 1)`` normalised value."""
-        X0, H, A, mask = _masked_graph(part, self.layout, self.use_sin)
+        return self._readout(_masked_graph(part, self.layout, self.use_sin), 1)[:, 0]
+
+    def node_values(self, graph: Graph, n_readout: int) -> Tensor:
+        """``(B, n_readout, 1)``: the values at the first ``n_readout`` nodes (for :class:`TeamCritic`)."""
+        return self._readout(_mask_graph(graph), n_readout)
+
+    def _readout(self, graph: Graph, n_readout: int) -> Tensor:
+        """Outputs at the first R nodes of a masked graph: ``(B, R, n)`` actions or ``(B, R, 1)`` values."""
+        X0, H, A, mask = graph
+        R = n_readout
         XL, HL = self.egn(X0, self.embed(self.norm(H)), A, mask)
-        r = XL[:, 1:] - XL[:, :1]                                          # (B, M-1, C, n)
-        w = A[:, 0, 1:]                                                    # (B, M-1), 0 if absent
-        denom = w.sum(-1, keepdim=True).clamp_min(_EPS)                    # (B, 1)
+        r = XL[:, None] - XL[:, :R, None]                                  # (B, R, M, C, n)
+        w = A[:, :R]                                                       # (B, R, M), 0 on i=j and if absent
+        denom = w.sum(-1, keepdim=True).clamp_min(_EPS)                    # (B, R, 1)
         e = th.cat([channel_pair_products(r, self.pairs), w[..., None]], -1)
-        m = self.psi_e(self.u_i(HL[:, 0])[:, None] + self.u_j(HL[:, 1:]) + self.u_e(e))  # (B, M-1, msg)
-        m0 = (w[..., None] * m).sum(1) / denom                             # (B, msg)
-        xhat = XL[:, 0] - X0[:, 0]                                         # (B, C, n)
-        v0 = X0[:, 0, 1:2]                                                 # (B, 1, n) ego velocity
-        basis = th.cat([xhat, v0], 1)                                      # (B, C+1, n)
-        s = self.phi_o(th.cat([channel_pair_products(basis, self.ego_pairs), HL[:, 0], m0], -1))
+        m = self.psi_e(self.u_i(HL[:, :R])[:, :, None] + self.u_j(HL)[:, None] + self.u_e(e))  # (B, R, M, msg)
+        m0 = (w[..., None] * m).sum(2) / denom                             # (B, R, msg)
+        xhat = XL[:, :R] - X0[:, :R]                                       # (B, R, C, n)
+        v0 = X0[:, :R, 1:2]                                                # (B, R, 1, n) the node's velocity
+        basis = th.cat([xhat, v0], 2)                                      # (B, R, C+1, n)
+        s = self.phi_o(th.cat([channel_pair_products(basis, self.ego_pairs), HL[:, :R], m0], -1))
         if self.out == "value":
             assert self.phi_v is not None
             return self.phi_v(s)
         assert self.psi_x is not None
-        coef = self.psi_x(m) * w[..., None]                                # (B, M-1, C)
-        neighbours = (coef[..., None] * r).sum((1, 2)) / denom             # (B, n)
-        return neighbours + (s[..., None] * basis).sum(1)
+        coef = self.psi_x(m) * w[..., None]                                # (B, R, M, C)
+        neighbours = (coef[..., None] * r).sum((2, 3)) / denom             # (B, R, n)
+        return neighbours + (s[..., None] * basis).sum(2)
 
 
 class EGNNPolicy(MAPPOPolicy):
@@ -198,6 +220,8 @@ class EGNNPolicy(MAPPOPolicy):
     :param message_dim: edge message size (HEPNPolicy's default 16; None: ``hidden_dim``)
     :param coord_hidden_dim: hidden width of phi_x (None: ``message_dim``)
     :param use_sin: also feed ``sin(theta)`` (only SO(2)-equivariant then)
+    :param team_critic: the critic is a :class:`~sb3_hepn.team_critic.TeamCritic` (one
+        evaluation per team state), as HEPNPolicy's
     :param kwargs: the remaining arguments of :class:`MAPPOPolicy`
     """
 
@@ -212,26 +236,27 @@ class EGNNPolicy(MAPPOPolicy):
         message_dim: int | None = 16,
         coord_hidden_dim: int | None = None,
         use_sin: bool = False,
+        team_critic: bool = True,
         **kwargs: Any,
     ) -> None:
         _check_graph_args("EGNNPolicy", action_space, hidden_dim=hidden_dim, n_layers=n_layers)
         self.hidden_dim, self.n_layers, self.message_dim = hidden_dim, n_layers, message_dim
-        self.coord_hidden_dim, self.use_sin = coord_hidden_dim, use_sin
+        self.coord_hidden_dim, self.use_sin, self.team_critic = coord_hidden_dim, use_sin, bool(team_critic)
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
-    def _head(self, layout: GraphLayout, out: str) -> EGNNHead:
+    def _head(self, layout: GraphLayout, out: str, team: bool = False) -> EGNNHead:
         return EGNNHead(layout, out, self.hidden_dim, self.n_layers, self.message_dim,
-                        self.coord_hidden_dim, use_sin=self.use_sin)
+                        self.coord_hidden_dim, use_sin=self.use_sin, team=team)
 
     def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
-        critic_layout = self.layout.critic if self.layout.critic is not None else self.layout.actor
-        return self._head(self.layout.actor, "action"), self._head(critic_layout, "value")
+        return self._head(self.layout.actor, "action"), graph_critic(self.layout, self.team_critic, self._head)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(dict(hidden_dim=self.hidden_dim, n_layers=self.n_layers, message_dim=self.message_dim,
-                         coord_hidden_dim=self.coord_hidden_dim, use_sin=self.use_sin))
+                         coord_hidden_dim=self.coord_hidden_dim, use_sin=self.use_sin, team_critic=self.team_critic))
         return data
+
 
 
 # ====================================================================== GNN (raw coordinates)
@@ -281,6 +306,8 @@ class GNNHead(nn.Module):
     :param n_layers: message-passing layers
     :param message_dim: message size (None: ``hidden_dim``)
     :param use_sin: also feed ``sin(theta)``
+    :param team: the head reads :func:`~sb3_hepn.nn.graph.team_graph` graphs (inside a
+        :class:`~sb3_hepn.team_critic.TeamCritic`; coordinates relative to the centroid)
     """
 
     def __init__(
@@ -293,10 +320,11 @@ class GNNHead(nn.Module):
         use_sin: bool = True,
         out_gain: float = 1.0,
         n_channels: int = 2,
+        team: bool = False,
     ) -> None:
         super().__init__()
         self.layout, self.use_sin = layout, use_sin
-        in_dim = node_feature_dim(layout, use_sin) + 2 * n_channels
+        in_dim = node_feature_dim(layout, use_sin, team) + 2 * n_channels
         self.norm = nn.LayerNorm(in_dim)
         self.embed = nn.Linear(in_dim, hidden_dim)
         self.layers = nn.ModuleList(MPNNLayer(hidden_dim, 2 * n_channels + 1, message_dim) for _ in range(n_layers))
@@ -307,13 +335,20 @@ class GNNHead(nn.Module):
 
     def forward(self, part: Tensor) -> Tensor:
         """``(B, layout.size) -> (B, out_dim)``."""
-        X, H, w, mask = _masked_graph(part, self.layout, self.use_sin)
+        return self._readout(_masked_graph(part, self.layout, self.use_sin), 1)[:, 0]
+
+    def node_values(self, graph: Graph, n_readout: int) -> Tensor:
+        """``(B, n_readout, out_dim)``: the outputs at the first ``n_readout`` nodes (for :class:`TeamCritic`)."""
+        return self._readout(_mask_graph(graph), n_readout)
+
+    def _readout(self, graph: Graph, n_readout: int) -> Tensor:
+        X, H, w, mask = graph
         Xf = X.flatten(-2)                                                 # (B, M, 2C) raw numbers
         h = self.embed(self.norm(th.cat([H, Xf], -1)))
         e = th.cat([Xf[:, :, None] - Xf[:, None, :], w[..., None]], -1)    # (B, M, M, 2C + 1)
         for layer in self.layers:
             h = layer(h, e, w, mask)
-        return self.head(h[:, 0])
+        return self.head(h[:, :n_readout])
 
 
 class GNNPolicy(MAPPOPolicy):
@@ -331,6 +366,8 @@ class GNNPolicy(MAPPOPolicy):
     :param message_dim: message size (HEPNPolicy's default 16; None: ``hidden_dim``)
     :param use_sin: also feed ``sin(theta)`` (default True: the network is not equivariant
         anyway, so it gets the whole observation, as the MLP does)
+    :param team_critic: the critic is a :class:`~sb3_hepn.team_critic.TeamCritic` (one
+        evaluation per team state, coordinates relative to the team's centroid)
     :param kwargs: the remaining arguments of :class:`MAPPOPolicy`
     """
 
@@ -344,24 +381,26 @@ class GNNPolicy(MAPPOPolicy):
         n_layers: int = 2,
         message_dim: int | None = 16,
         use_sin: bool = True,
+        team_critic: bool = True,
         **kwargs: Any,
     ) -> None:
         _check_graph_args("GNNPolicy", action_space, hidden_dim=hidden_dim, n_layers=n_layers)
         self.hidden_dim, self.n_layers, self.message_dim, self.use_sin = hidden_dim, n_layers, message_dim, use_sin
+        self.team_critic = bool(team_critic)
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
+    def _head(self, layout: GraphLayout, out: str, team: bool = False) -> GNNHead:
+        out_dim, gain = (self.action_dim, 0.01) if out == "action" else (1, 1.0)
+        return GNNHead(layout, out_dim, hidden_dim=self.hidden_dim, n_layers=self.n_layers,
+                       message_dim=self.message_dim, use_sin=self.use_sin, out_gain=gain, team=team)
+
     def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
-        critic_layout = self.layout.critic if self.layout.critic is not None else self.layout.actor
-        common = dict(hidden_dim=self.hidden_dim, n_layers=self.n_layers, message_dim=self.message_dim,
-                      use_sin=self.use_sin)
-        actor = GNNHead(self.layout.actor, self.action_dim, out_gain=0.01, **common)  # type: ignore[arg-type]
-        critic = GNNHead(critic_layout, 1, out_gain=1.0, **common)  # type: ignore[arg-type]
-        return actor, critic
+        return self._head(self.layout.actor, "action"), graph_critic(self.layout, self.team_critic, self._head)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(dict(hidden_dim=self.hidden_dim, n_layers=self.n_layers, message_dim=self.message_dim,
-                         use_sin=self.use_sin))
+                         use_sin=self.use_sin, team_critic=self.team_critic))
         return data
 
 

@@ -12,7 +12,7 @@ described by an :class:`envs.layout.ObservationLayout`, which every policy needs
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch as th
@@ -24,11 +24,12 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from envs.layout import GraphLayout, ObservationLayout
-from sb3_hepn.nn.graph import node_feature_dim, observation_to_graph
+from sb3_hepn.nn.graph import Graph, node_feature_dim, observation_to_graph
 from sb3_hepn.nn.hepn import HEPN
+from sb3_hepn.team_critic import TeamCritic
 from sb3_hepn.value_norm import ValueNorm
 
-__all__ = ["MAPPOPolicy", "MAPPOMlpPolicy", "HEPNPolicy"]
+__all__ = ["MAPPOPolicy", "MAPPOMlpPolicy", "HEPNPolicy", "graph_critic"]
 
 
 class MAPPOPolicy(ActorCriticPolicy):
@@ -259,8 +260,20 @@ class MAPPOPolicy(ActorCriticPolicy):
             raise ValueError(f"the actor must return (B, {self.action_dim}) means, got {tuple(mean.shape)}")
         return mean
 
-    def _normalized_values(self, features: th.Tensor) -> th.Tensor:
-        values = self.critic(features[:, self._critic_slice])
+    @property
+    def critic_team_size(self) -> int | None:
+        """Agents per team state if the critic can evaluate whole teams at once (a
+        :class:`~sb3_hepn.team_critic.TeamCritic`), else ``None``."""
+        return getattr(self.critic, "team_size", None)
+
+    def _normalized_values(self, features: th.Tensor, team_size: int | None = None) -> th.Tensor:
+        part = features[:, self._critic_slice]
+        if team_size is None:
+            values = self.critic(part)
+        elif self.critic_team_size is None:
+            raise ValueError(f"team_size={team_size}: the critic of {type(self).__name__} evaluates rows one by one")
+        else:
+            values = self.critic(part, team_size=team_size)
         if values.shape != (features.shape[0], 1):
             raise ValueError(f"the critic must return (B, 1) values, got {tuple(values.shape)}")
         return values
@@ -302,8 +315,19 @@ class MAPPOPolicy(ActorCriticPolicy):
         values = self.denormalize_values(self._normalized_values(features))
         return actions.reshape((-1, *self.action_space.shape)), values, log_prob  # type: ignore[misc]
 
+    def actions_and_log_prob(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
+        """Actions and their log-probabilities from the actor alone (rollouts defer the critic).
+
+        :param obs: observation rows
+        :param deterministic: return the mean action instead of a sample
+        """
+        distribution = self._distribution(self._mean_actions(self._features(obs)))
+        actions = distribution.get_actions(deterministic=deterministic)
+        log_prob = distribution.log_prob(actions)
+        return actions.reshape((-1, *self.action_space.shape)), log_prob  # type: ignore[misc]
+
     def evaluate_actions_normalized(
-        self, obs: PyTorchObs, actions: th.Tensor
+        self, obs: PyTorchObs, actions: th.Tensor, team_size: int | None = None
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """Like :meth:`evaluate_actions`, with the critic's *normalised* values (used by the trainer).
 
@@ -312,6 +336,9 @@ class MAPPOPolicy(ActorCriticPolicy):
 
         :param obs: observation rows
         :param actions: actions to evaluate
+        :param team_size: the rows come in whole teams of this many agents (row ``k * N + a``
+            is agent ``a`` of team state ``k``), so a team critic evaluates one graph per team
+            (see :attr:`critic_team_size`); ``None``: row by row
         :return: normalised values ``(B, 1)``, log-likelihoods ``(B,)`` and entropies ``(B,)``
         """
         self._clear_auxiliary_losses()
@@ -319,7 +346,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         distribution = self._distribution(self._mean_actions(features))
         log_prob = distribution.log_prob(actions)
         entropy = distribution.entropy()
-        return self._normalized_values(features), log_prob, entropy
+        return self._normalized_values(features, team_size), log_prob, entropy
 
     def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """De-normalised values, log-likelihoods and entropies of ``actions``.
@@ -337,12 +364,13 @@ class MAPPOPolicy(ActorCriticPolicy):
         """
         return self._distribution(self._mean_actions(self._features(obs)))
 
-    def predict_values(self, obs: PyTorchObs) -> th.Tensor:
+    def predict_values(self, obs: PyTorchObs, team_size: int | None = None) -> th.Tensor:
         """De-normalised values (reads the critic's part of ``obs`` only).
 
         :param obs: observation rows
+        :param team_size: as in :meth:`evaluate_actions_normalized`
         """
-        return self.denormalize_values(self._normalized_values(self._features(obs)))
+        return self.denormalize_values(self._normalized_values(self._features(obs), team_size))
 
 
 def _mlp(
@@ -469,13 +497,37 @@ class GraphHead(nn.Module):
         self.last_auxiliary_loss = out.partition_loss
         return out.action if self.network.out == "action" else out.value
 
+    def node_values(self, graph: Graph, n_readout: int) -> th.Tensor:
+        """``(B, n_readout, 1)``: the values at the first ``n_readout`` nodes (for :class:`TeamCritic`)."""
+        out = self.network(*graph, readout_nodes=n_readout)
+        self.last_auxiliary_loss = out.partition_loss
+        return out.node_value
+
+
+def graph_critic(layout: ObservationLayout, team_critic: bool, head: Callable[..., nn.Module]) -> nn.Module:
+    """The critic of a graph policy, built by ``head(graph_layout, "value", team=False)``.
+
+    :param layout: the observation layout
+    :param team_critic: wrap a team-graph head in a :class:`TeamCritic` (needs a global part)
+    :param head: builds the value network of one graph part
+    :return: the team critic, or a per-row head on the global part (on the local part
+        when there is none)
+    """
+    if layout.critic is None:
+        return head(layout.actor, "value")
+    if team_critic:
+        return TeamCritic(head(layout.critic, "value", team=True), layout.critic)
+    return head(layout.critic, "value")
+
 
 class HEPNPolicy(MAPPOPolicy):
     """HEPN actor and HEPN critic (SPEC.md; supplement 3.1), trained by :class:`~sb3_hepn.HEPNPPO`.
 
     The actor builds the ego agent's local graph from the actor part of each row and outputs
     Eq. 17's equivariant mean velocity; the critic, an independent HEPN, builds the global
-    graph from the critic part and outputs ``phi_V(H_out)`` at the ego's node. Both add
+    graph from the critic part and outputs ``phi_V(H_out)`` at the ego's node (by default
+    the team graph of :class:`~sb3_hepn.team_critic.TeamCritic`: in training one graph per
+    team state gives every agent its value at its own node). Both add
     their partition loss (Eq. 11) to :meth:`auxiliary_loss`. The default network is
     O(2)-equivariant and translation- and permutation-invariant in the observed nodes.
 
@@ -495,6 +547,9 @@ class HEPNPolicy(MAPPOPolicy):
     :param beta: weight of ``L_orth`` in the partition loss
     :param coord_hidden_dim: hidden width of the coordinate MLPs ``phi_x`` (None: ``message_dim``)
     :param use_sin: also feed ``sin(theta)``, which makes the policy only SO(2)-equivariant
+    :param team_critic: the critic reads the team graph (:class:`~sb3_hepn.team_critic.TeamCritic`:
+        one evaluation per team state in training, values read at every agent's node); False:
+        the ego-centred global graph of each row (with the ego-relative scalars)
     :param kwargs: the remaining arguments of :class:`MAPPOPolicy`
     """
 
@@ -514,6 +569,7 @@ class HEPNPolicy(MAPPOPolicy):
         message_dim: int | None = 16,
         coord_hidden_dim: int | None = None,
         use_sin: bool = False,
+        team_critic: bool = True,
         **kwargs: Any,
     ) -> None:
         if action_space.shape != (2,):
@@ -524,19 +580,19 @@ class HEPNPolicy(MAPPOPolicy):
         self.hidden_dim, self.n_layers, self.n_high_layers = hidden_dim, n_layers, n_high_layers
         self.n_clusters, self.pooling, self.sigma, self.beta = n_clusters, pooling, sigma, beta
         self.message_dim, self.coord_hidden_dim, self.use_sin = message_dim, coord_hidden_dim, use_sin
+        self.team_critic = bool(team_critic)
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
-    def _hepn(self, layout: GraphLayout, out: str) -> GraphHead:
+    def _hepn(self, layout: GraphLayout, out: str, team: bool = False) -> GraphHead:
         network = HEPN(
-            node_feature_dim(layout, self.use_sin), self.hidden_dim, n_channels=2, n_layers=self.n_layers,
+            node_feature_dim(layout, self.use_sin, team), self.hidden_dim, n_channels=2, n_layers=self.n_layers,
             n_high_layers=self.n_high_layers, n_clusters=self.n_clusters, pooling=self.pooling, out=out,
             sigma=self.sigma, beta=self.beta, coord_hidden_dim=self.coord_hidden_dim, message_dim=self.message_dim,
         )
         return GraphHead(layout, network, self.use_sin)
 
     def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
-        critic_layout = self.layout.critic if self.layout.critic is not None else self.layout.actor
-        return self._hepn(self.layout.actor, "action"), self._hepn(critic_layout, "value")
+        return self._hepn(self.layout.actor, "action"), graph_critic(self.layout, self.team_critic, self._hepn)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -545,6 +601,7 @@ class HEPNPolicy(MAPPOPolicy):
                 hidden_dim=self.hidden_dim, n_layers=self.n_layers, n_high_layers=self.n_high_layers,
                 n_clusters=self.n_clusters, pooling=self.pooling, sigma=self.sigma, beta=self.beta,
                 message_dim=self.message_dim, coord_hidden_dim=self.coord_hidden_dim, use_sin=self.use_sin,
+                team_critic=self.team_critic,
             )
         )
         return data

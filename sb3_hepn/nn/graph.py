@@ -9,6 +9,10 @@ Node 0 is the ego agent, node ``k + 1`` is slot ``k`` of the layout (see :mod:`e
   O(2)-equivariant);
 - ``A`` (B, M, M): 1 between two present nodes, 0 elsewhere and on the diagonal;
 - ``mask`` (B, M): present nodes.
+
+:func:`team_graph` builds the critic's graph of a whole team state instead: the same nodes,
+centred on their centroid and without the ego-relative scalars, so that one evaluation
+serves every agent of the team (read out at each agent's node).
 """
 
 from __future__ import annotations
@@ -29,9 +33,11 @@ class Graph(NamedTuple):
     mask: torch.Tensor
 
 
-def node_feature_dim(layout: GraphLayout, use_sin: bool = False) -> int:
-    """``F``, the width of ``H`` built from ``layout``."""
+def node_feature_dim(layout: GraphLayout, use_sin: bool = False, team: bool = False) -> int:
+    """``F``, the width of ``H`` built from ``layout`` (by :func:`team_graph` if ``team``)."""
     type_dim = layout.offsets()["type"].stop - layout.offsets()["type"].start
+    if team:
+        return type_dim + 1
     return 1 + type_dim + 2 + int(use_sin) + 1 + layout.n_extra
 
 
@@ -59,4 +65,27 @@ def observation_to_graph(part: torch.Tensor, layout: GraphLayout, use_sin: bool 
 
     m = mask.to(part.dtype)
     A = m[:, :, None] * m[:, None, :] * (1.0 - torch.eye(mask.shape[1], dtype=part.dtype, device=part.device))
+    return Graph(X, H, A, mask)
+
+
+def team_graph(part: torch.Tensor, layout: GraphLayout) -> Graph:
+    """The graph of the team state in each row of ``part``, the same for every agent's row.
+
+    Nodes and ``X`` as in :func:`observation_to_graph`, but the positions are centred on the
+    centroid of the present nodes and ``H`` holds only ``[type one-hot, speed]``: nothing
+    refers to the ego. Rows of two agents of one team state therefore give the same graph,
+    up to the order of the nodes (and float rounding), and a permutation-equivariant network
+    read out at agent ``a``'s node gives agent ``a``'s output from any agent's row.
+    """
+    X, _, A, mask = observation_to_graph(part, layout)
+    f = layout.offsets()
+    _, slots = layout.split(part)
+    m = mask.to(part.dtype)
+    centroid = (X[:, :, 0] * m[..., None]).sum(1) / m.sum(1, keepdim=True)         # (B, n)
+    X = torch.stack([X[:, :, 0] - centroid[:, None], X[:, :, 1]], dim=2)
+    type_dim = f["type"].stop - f["type"].start
+    ego_type = part.new_zeros(part.shape[0], 1, type_dim)
+    ego_type[..., 0] = 1.0
+    types = torch.cat([ego_type, slots[..., f["type"]]], dim=1)
+    H = torch.cat([types, X[:, :, 1].norm(dim=-1, keepdim=True)], dim=-1)
     return Graph(X, H, A, mask)

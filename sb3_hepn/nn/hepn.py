@@ -16,7 +16,8 @@ with ``Xhat = X^(L) - X^(0)`` and ``Xhat_map = X_map - X^(0)``.
 
 Decisions (where SPEC leaves room):
 
-- the heads are evaluated at node 0 (the ego) only, unless ``all_nodes=True``;
+- the heads are evaluated at node 0 (the ego) only, unless ``all_nodes=True`` or
+  ``readout_nodes > 1`` (the team critic reads the value of every agent of one team graph);
 - absent nodes' ``X`` and ``H`` are replaced by 0 on entry, so whatever they hold has
   exactly no influence (bit for bit). A node that is present but has no edges still takes
   part in the ECM pooling, so "outside the visual range" must be expressed by the mask;
@@ -104,12 +105,13 @@ class HEPNOutput(NamedTuple):
     """What :meth:`HEPN.forward` returns (heads read at node 0, the ego)."""
 
     action: Tensor | None            # (B, n) actor mean (out="action")
-    value: Tensor | None             # (B, 1) V (out="value") or Q (out="q")
+    value: Tensor | None             # (B, 1) V (out="value") or Q (out="q") at node 0
     h_out: Tensor                    # (B, out_dim) Eq. 16 features at the ego
     P: Tensor                        # (B, M, K) soft assignment
     partition_loss: Tensor | None    # () mean over the batch (None when not computed)
     partition_loss_per_graph: Tensor | None  # (B,)
     node_action: Tensor | None       # (B, M, n) every node's action if requested (actor)
+    node_value: Tensor | None = None  # (B, R, 1) V at the first R = readout_nodes nodes (out="value")
 
 
 class HEPN(nn.Module):
@@ -174,6 +176,7 @@ class HEPN(nn.Module):
         action: Tensor | None = None,
         all_nodes: bool = False,
         with_partition_loss: bool | None = None,
+        readout_nodes: int = 1,
     ) -> HEPNOutput:
         """
         :param X: (B, M, C, n) vectors, node 0 the ego
@@ -184,6 +187,8 @@ class HEPN(nn.Module):
         :param all_nodes: also return every node's action (actor)
         :param with_partition_loss: compute the partition loss (default: only while gradients
             are enabled; otherwise both partition-loss fields are ``None``)
+        :param readout_nodes: evaluate the heads at the first ``readout_nodes`` nodes
+            (``node_value`` holds the values there; the other outputs stay at node 0)
         """
         zero = torch.zeros((), dtype=X.dtype, device=X.device)
         X0 = torch.where(mask[..., None, None], X, zero)
@@ -199,21 +204,23 @@ class HEPN(nn.Module):
             with_partition_loss = torch.is_grad_enabled()
         part = partition_loss(g.P, X0[:, :, 0], A, mask, self.sigma, self.beta, "none") if with_partition_loss else None
         # heads at the ego only, unless every node's action is asked for
-        sl = slice(None) if all_nodes and self.out == "action" else slice(0, 1)
+        sl = slice(None) if all_nodes and self.out == "action" else slice(0, readout_nodes)
         H_out = self.action_module(Xhat[:, sl], Xhat_map[:, sl], HL[:, sl], H_map[:, sl])
-        act = value = node_action = None
+        act = value = node_action = node_value = None
         if self.out == "action":
             node_action = equivariant_action(Xhat_map[:, sl], H_out)
             act = node_action[:, 0]
             if not all_nodes:
                 node_action = None
         elif self.out == "value":
-            value = self.phi_v(H_out[:, 0])
+            node_value = self.phi_v(H_out)
+            value = node_value[:, 0]
         else:
             if action is None:
                 raise ValueError("out='q' needs the action")
             value = self.q_head(H_out[:, 0], action)
-        return HEPNOutput(act, value, H_out[:, 0], g.P, None if part is None else part.mean(), part, node_action)
+        return HEPNOutput(act, value, H_out[:, 0], g.P, None if part is None else part.mean(), part, node_action,
+                          node_value)
 
     def q_value(self, h_out: Tensor, action: Tensor) -> Tensor:
         """``Q = phi_Q(H_out, ||a||_2)`` from a forward pass's ``h_out`` (out="q")."""

@@ -3,16 +3,25 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import DictRolloutBuffer, RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import FloatSchedule, LinearSchedule, explained_variance, update_learning_rate
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutBufferSamples, Schedule
+from stable_baselines3.common.utils import (
+    FloatSchedule,
+    LinearSchedule,
+    explained_variance,
+    obs_as_tensor,
+    update_learning_rate,
+)
+from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.ppo import PPO
 from torch.nn import functional as F
 
@@ -77,6 +86,13 @@ class HEPNPPO(PPO):
 
     Actor and critic share no parameters, so one backward pass gives both networks their
     MAPPO gradients; each optimizer then steps once per minibatch.
+
+    Speed without changing the update: rollouts run the actor alone at each step and
+    evaluate the critic afterwards on the whole rollout in large batches
+    (:meth:`collect_rollouts`); and with a team critic (:attr:`MAPPOPolicy.critic_team_size`,
+    the graph policies' default) every minibatch and gradient chunk holds whole teams, so
+    the critic evaluates one graph per team state. ``batch_size`` and
+    ``gradient_chunk_size`` are then rounded down to whole teams (at least one).
 
     Differences from the MAPPO reference: ValueNorm is updated once per :meth:`train`
     (MAPPO updates it in every minibatch of every epoch), and the rollout's old values are
@@ -286,6 +302,116 @@ class HEPNPPO(PPO):
             return 0.5 * error.pow(2)
         return F.huber_loss(error, th.zeros_like(error), reduction="none", delta=self.huber_delta)
 
+    # ------------------------------------------------------------------ teams and minibatches
+    def _team_size(self) -> int | None:
+        """N if the critic evaluates whole teams and the rows hold whole teams, else ``None``."""
+        team_size = self.policy.critic_team_size
+        if team_size is None or self.n_envs % team_size:
+            return None
+        return team_size
+
+    @staticmethod
+    def _whole_teams(rows: int, team_size: int | None) -> int:
+        """``rows`` rounded down to whole teams (at least one team)."""
+        return rows if team_size is None else max(team_size, rows - rows % team_size)
+
+    def _minibatches(self, batch_size: int, team_size: int | None) -> Iterator[RolloutBufferSamples]:
+        """Shuffled minibatches of the rollout; with ``team_size``, of shuffled whole teams,
+        each team's rows in agent order (row ``k * N + a`` is agent ``a`` of team ``k``)."""
+        buffer = self.rollout_buffer
+        if team_size is None:
+            yield from buffer.get(batch_size)
+            return
+        if not buffer.generator_ready:
+            next(buffer.get(1))  # SB3 flattens the buffer (row e, step t -> e * n_steps + t) on first use
+        n_steps = buffer.buffer_size
+        teams = np.random.permutation(n_steps * (buffer.n_envs // team_size))
+        step, copy = teams % n_steps, teams // n_steps
+        rows = ((copy[:, None] * team_size + np.arange(team_size)) * n_steps + step[:, None]).reshape(-1)
+        for start in range(0, len(rows), batch_size):
+            yield buffer._get_samples(rows[start : start + batch_size])
+
+    # ------------------------------------------------------------------ rollouts
+    def collect_rollouts(
+        self, env: VecEnv, callback: BaseCallback, rollout_buffer: RolloutBuffer, n_rollout_steps: int
+    ) -> bool:
+        """SB3's rollout loop (``OnPolicyAlgorithm.collect_rollouts``) with the critic deferred.
+
+        At each step only the actor runs. After the loop, :meth:`_evaluate_values` computes
+        the values of every stored observation, of the last one, and of the final
+        observations of truncated episodes (bootstrapping, ``TimeLimit.truncated``) in large
+        batches (by whole teams for a team critic). The critic does not change during a
+        rollout, so these are the values that SB3 computes step by step.
+
+        :param env: the training VecEnv
+        :param callback: called at every step, and at the start and end of the rollout
+        :param rollout_buffer: the buffer to fill
+        :param n_rollout_steps: steps per env row
+        :return: ``False`` if a callback stopped the rollout early
+        """
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+        n_steps = 0
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        truncated: list[tuple[int, int, np.ndarray]] = []  # (step, row, final observation)
+        no_values = th.zeros(env.num_envs)  # filled in after the loop
+        while n_steps < n_rollout_steps:
+            with th.no_grad():
+                actions, log_probs = self.policy.actions_and_log_prob(obs_as_tensor(self._last_obs, self.device))
+            actions = actions.cpu().numpy()
+            clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
+            new_obs, rewards, dones, infos = env.step(clipped_actions)
+            self.num_timesteps += env.num_envs
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+            self._update_info_buffer(infos, dones)
+            for row in np.flatnonzero(dones):
+                final = infos[row].get("terminal_observation")
+                if final is not None and infos[row].get("TimeLimit.truncated", False):
+                    truncated.append((n_steps, int(row), final))
+            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, no_values, log_probs)
+            n_steps += 1
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+
+        last_values = self._evaluate_values(rollout_buffer, new_obs, truncated)
+        rollout_buffer.compute_returns_and_advantage(last_values=last_values, dones=dones)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    def _predict_values(self, obs: np.ndarray, team_size: int | None) -> np.ndarray:
+        """De-normalised values of ``obs`` rows, in no-grad batches of bounded size."""
+        chunk = self._whole_teams(self.gradient_chunk_size or 4096, team_size)
+        values = []
+        with th.no_grad():
+            for start in range(0, len(obs), chunk):
+                batch = obs_as_tensor(obs[start : start + chunk], self.device)
+                values.append(self.policy.predict_values(batch, team_size).flatten().cpu().numpy())  # type: ignore[arg-type]
+        return np.concatenate(values)
+
+    def _evaluate_values(
+        self, buffer: RolloutBuffer, last_obs: np.ndarray, truncated: list[tuple[int, int, np.ndarray]]
+    ) -> th.Tensor:
+        """Fill ``buffer.values``, add ``gamma * V(final observation)`` to the rewards of
+        truncated steps, and return the values of ``last_obs`` (for GAE).
+
+        :param buffer: the full rollout buffer, observations ``(n_steps, n_envs, D)``
+        :param last_obs: ``(n_envs, D)`` the observations after the last step
+        :param truncated: ``(step, row, final observation)`` of every truncated episode
+        """
+        team_size = self._team_size()
+        rows = np.concatenate([buffer.observations.reshape(-1, buffer.observations.shape[-1]), last_obs])
+        values = self._predict_values(rows, team_size)  # (step, row) order: whole teams
+        buffer.values[:] = values[: -buffer.n_envs].reshape(buffer.values.shape)
+        if truncated:
+            final_values = self._predict_values(np.stack([obs for *_, obs in truncated]), None)
+            for (step, row, _), value in zip(truncated, final_values):
+                buffer.rewards[step, row] += self.gamma * value
+        return th.as_tensor(values[-buffer.n_envs :])
+
     def train(self) -> None:
         """Update the policy on the current rollout (see the class docstring for the loss)."""
         self.policy.set_training_mode(True)
@@ -297,7 +423,8 @@ class HEPNPPO(PPO):
 
         buffer = self.rollout_buffer
         self.policy.update_value_norm(th.as_tensor(buffer.returns, device=self.device))
-        batch_size = self.batch_size or buffer.buffer_size * buffer.n_envs
+        team_size = self._team_size()
+        batch_size = self._whole_teams(self.batch_size or buffer.buffer_size * buffer.n_envs, team_size)
         actor_params = self.policy.actor_parameters()
         critic_params = self.policy.critic_parameters()
 
@@ -307,9 +434,9 @@ class HEPNPPO(PPO):
         continue_training = True
         for epoch in range(self.n_epochs):
             approx_kl_divs = []
-            for rollout_data in buffer.get(batch_size):
+            for rollout_data in self._minibatches(batch_size, team_size):
                 n_rows = len(rollout_data.advantages)
-                chunk = self.gradient_chunk_size or n_rows
+                chunk = self._whole_teams(self.gradient_chunk_size or n_rows, team_size)
                 advantages = rollout_data.advantages
                 if self.normalize_advantage and n_rows > 1:
                     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
@@ -323,7 +450,7 @@ class HEPNPPO(PPO):
                     rows = slice(start, start + chunk)
                     weight = min(chunk, n_rows - start) / n_rows
                     values, log_prob, entropy = self.policy.evaluate_actions_normalized(
-                        rollout_data.observations[rows], rollout_data.actions[rows]
+                        rollout_data.observations[rows], rollout_data.actions[rows], team_size
                     )
                     values = values.flatten()
                     aux_loss = self.policy.auxiliary_loss()
