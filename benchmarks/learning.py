@@ -76,13 +76,14 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     if cell.get("smoke"):
         shrink(config)
 
-    episodes: list[tuple[int, float]] = []
+    episodes: list[tuple[int, float, float]] = []  # (env steps, team return, wall-clock seconds)
 
     class Episodes(BaseCallback):
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
                 if "episode" in info:
-                    episodes.append((self.num_timesteps // cell["n_agents"], info["episode"]["r"]))
+                    episodes.append((self.num_timesteps // cell["n_agents"], info["episode"]["r"],
+                                     time.perf_counter() - start))
             return True
 
     start = time.perf_counter()
@@ -179,6 +180,16 @@ def _curve(episodes: list, grid: np.ndarray, window: int = 10) -> np.ndarray:
     return np.interp(grid, steps, smooth, left=np.nan)
 
 
+def seconds_at(result: dict[str, Any], step: float, horizon: float) -> float:
+    """Wall-clock training seconds of a run when it reached ``step`` env steps: the time
+    stamp of its first episode ending at or after ``step`` (cells stored without time
+    stamps: the training time scaled by ``step / horizon``)."""
+    stamped = [e for e in result["episodes"] if len(e) > 2 and e[0] >= step]
+    if stamped:
+        return float(stamped[0][2])
+    return result["train_seconds"] * step / horizon
+
+
 def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
     import matplotlib
 
@@ -189,10 +200,11 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
                for c in cells]
     with (out / "learning.csv").open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["task", "method", "seed", "env_steps", "team_return"])
+        writer.writerow(["task", "method", "seed", "env_steps", "team_return", "wall_seconds"])
         for r in results:
-            for steps, ret in r["episodes"]:
-                writer.writerow([r["task"], r["method"], r["seed"], steps, f"{ret:.6g}"])
+            for steps, ret, *seconds in r["episodes"]:
+                writer.writerow([r["task"], r["method"], r["seed"], steps, f"{ret:.6g}",
+                                 f"{seconds[0]:.2f}" if seconds else ""])
     lines = [f"# Learning benchmark\n\n{settings}\n"]
     for task in dict.fromkeys(r["task"] for r in results):
         rows = [r for r in results if r["task"] == task]
@@ -219,9 +231,8 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str) -> str:
                 hit = np.flatnonzero(mean >= mlp_final)
                 reach, seconds = "not reached", "-"
                 if len(hit):
-                    # wall-clock: the run's training time scaled by the fraction of its steps
-                    mean_seconds = np.mean([r["train_seconds"] for r in rs])
-                    reach, seconds = f"{grid[hit[0]]:,.0f}", f"{mean_seconds * grid[hit[0]] / horizon:.0f}"
+                    step = grid[hit[0]]
+                    reach, seconds = f"{step:,.0f}", f"{np.mean([seconds_at(r, step, horizon) for r in rs]):.0f}"
             row = [method, f"{np.mean(finals):.1f} ± {np.std(finals):.1f}", reach, seconds]
             for key in ("mirrored", "transfer"):
                 vals = [r[key]["team_return_mean"] for r in rs if key in r]

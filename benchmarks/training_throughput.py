@@ -24,7 +24,8 @@ METHODS = {
     "hepn": ("HEPNPolicy", {}, "HEPN-PPO, HEPNPolicy defaults (hidden 64, messages 16, 1+1 EGN layers)"),
     "hepn-wide": ("HEPNPolicy", dict(hidden_dim=128, message_dim=128, n_layers=2),
                   "HEPN-PPO, Table-1 width: hidden 128, messages 128, 2+1 EGN layers"),
-    "egnn": ("EGNNPolicy", {}, "flat EGNN (2 layers)"),
+    "egnn": ("EGNNPolicy", {}, "flat EGNN (1 EGN layer, as HEPN's low level)"),
+    "egnn-2": ("EGNNPolicy", dict(n_layers=2), "flat EGNN with 2 EGN layers"),
     "gnn": ("GNNPolicy", {}, "GNN on raw coordinates (2 layers)"),
     "esp": ("ESPPolicy", {}, "MLP with O(2) augmentation + consistency loss"),
 }

@@ -2,7 +2,7 @@
 
 Three :class:`~sb3_hepn.policies.MAPPOPolicy` subclasses, in the size class of
 :class:`~sb3_hepn.policies.HEPNPolicy`'s defaults (graph nets: ``hidden_dim=64``,
-``message_dim=16``, two message-passing layers), batched over rows and nodes:
+``message_dim=16``), batched over rows and nodes:
 
 - :class:`EGNNPolicy` -- HEPN's ablation: the same EGN layers as HEPN without the cluster /
   remap hierarchy, with an O(2)-equivariant readout at the ego. O(2)-equivariant actor,
@@ -133,7 +133,7 @@ class EGNNHead(nn.Module):
         layout: GraphLayout,
         out: str,
         hidden_dim: int = 64,
-        n_layers: int = 2,
+        n_layers: int = 1,
         message_dim: int | None = 16,
         coord_hidden_dim: int | None = None,
         coord_init_gain: float = 1e-3,
@@ -216,7 +216,8 @@ class EGNNPolicy(MAPPOPolicy):
     :param lr_schedule: learning-rate schedule of the actor
     :param layout: the observation layout (required; ``venv.layout``)
     :param hidden_dim: node feature size (HEPNPolicy's default 64)
-    :param n_layers: EGN layers (default 2: the depth of HEPN's low + high EGN)
+    :param n_layers: EGN layers (default 1: HEPN's low-level EGN; the readout adds one
+        ego-centred message round, where HEPN has its cluster graph)
     :param message_dim: edge message size (HEPNPolicy's default 16; None: ``hidden_dim``)
     :param coord_hidden_dim: hidden width of phi_x (None: ``message_dim``)
     :param use_sin: also feed ``sin(theta)`` (only SO(2)-equivariant then)
@@ -232,7 +233,7 @@ class EGNNPolicy(MAPPOPolicy):
         lr_schedule: Schedule,
         layout: ObservationLayout | None = None,
         hidden_dim: int = 64,
-        n_layers: int = 2,
+        n_layers: int = 1,
         message_dim: int | None = 16,
         coord_hidden_dim: int | None = None,
         use_sin: bool = False,

@@ -90,7 +90,7 @@ def test_egnn_actor_equivariant_and_critic_invariant(venv_obs, reflect: bool) ->
     q = orthogonal(reflect, seed=1 + reflect)
     t = th.tensor([2.5, -1.5], dtype=th.float64)
     a, v = actor_and_value(policy, obs)
-    assert a.norm(dim=-1).min() > 1e-2
+    assert a.norm(dim=-1).min() > 1e-3  # far above the 1e-9 tolerance
     # the ego's coordinate update is far from ~0 (its term in the readout is really tested)
     head = policy.actor
     X0, H, A, mask = _masked_graph(obs[:, policy.layout.actor_slice], head.layout, False)

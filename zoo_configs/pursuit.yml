@@ -113,7 +113,7 @@ pursuit_v0:
     policy_kwargs:
       hidden_dim: 64
       message_dim: 16
-      n_layers: 2
+      n_layers: 1   # HEPN's low-level EGN, without the hierarchy
       log_std_init: -0.5
     n_steps: 200
     n_epochs: 5

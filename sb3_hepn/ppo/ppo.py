@@ -357,7 +357,7 @@ class HEPNPPO(PPO):
         truncated: list[tuple[int, int, np.ndarray]] = []  # (step, row, final observation)
         no_values = th.zeros(env.num_envs)  # filled in after the loop
         while n_steps < n_rollout_steps:
-            with th.no_grad():
+            with th.inference_mode():
                 actions, log_probs = self.policy.actions_and_log_prob(obs_as_tensor(self._last_obs, self.device))
             actions = actions.cpu().numpy()
             clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
@@ -386,7 +386,7 @@ class HEPNPPO(PPO):
         """De-normalised values of ``obs`` rows, in no-grad batches of bounded size."""
         chunk = self._whole_teams(self.gradient_chunk_size or 4096, team_size)
         values = []
-        with th.no_grad():
+        with th.inference_mode():
             for start in range(0, len(obs), chunk):
                 batch = obs_as_tensor(obs[start : start + chunk], self.device)
                 values.append(self.policy.predict_values(batch, team_size).flatten().cpu().numpy())  # type: ignore[arg-type]
