@@ -118,7 +118,7 @@ def _write_atomic(path: Path, payload: dict[str, Any]) -> None:
 def run_grid(cells: list[dict[str, Any]], out: Path, backend: str, workers: int, retries: int) -> None:
     cell_dir = out / "cells"
     cell_dir.mkdir(parents=True, exist_ok=True)
-    todo = [c for c in cells if not (cell_dir / f"{cell_name(c['task'], c['method'], c['seed'])}.json").exists()]
+    todo = [c for c in cells if not _finished(cell_dir, c)]
     print(f"{len(cells) - len(todo)} cells done, {len(todo)} to run on {backend}", flush=True)
     if not todo:
         return
@@ -126,6 +126,15 @@ def run_grid(cells: list[dict[str, Any]], out: Path, backend: str, workers: int,
         _run_ray(todo, cell_dir, retries)
     else:
         _run_local(todo, cell_dir, workers, retries)
+
+
+def _finished(cell_dir: Path, cell: dict[str, Any]) -> bool:
+    """A stored result of this cell with the same settings (budget, N, ...); other settings rerun."""
+    path = cell_dir / f"{cell_name(cell['task'], cell['method'], cell['seed'])}.json"
+    if not path.exists():
+        return False
+    stored = json.loads(path.read_text())
+    return all(stored.get(key) == value for key, value in cell.items())
 
 
 def _store(cell_dir: Path, result: dict[str, Any]) -> None:

@@ -31,6 +31,11 @@ def test_local_grid_report_and_resume(tmp_path, capsys):
     assert "2 cells done, 0 to run" in capsys.readouterr().out
     assert (tmp_path / "cells" / "pursuit__mlp__seed0.json").stat().st_mtime == mtime
 
+    bigger = [dict(c, steps=2 * c["steps"]) for c in cells[:1]]  # another budget: not the stored result
+    learning.run_grid(bigger, tmp_path, backend="local", workers=1, retries=0)
+    assert "0 cells done, 1 to run" in capsys.readouterr().out
+    assert json.loads((tmp_path / "cells" / "pursuit__mlp__seed0.json").read_text())["steps"] == 2 * TINY["steps"]
+
 
 def test_ray_grid_on_a_local_instance(tmp_path, monkeypatch):
     ray = pytest.importorskip("ray", reason="Ray is the optional extra .[ray]; make test installs it")
