@@ -84,8 +84,28 @@ def _check_graph_args(name: str, action_space: spaces.Space, **ints: int) -> Non
             raise ValueError(f"{key} must be an integer >= 1, got {value!r}")
 
 
+class _ReadoutHead(nn.Module):
+    """A graph head read out at node 0 of each row's graph (:meth:`forward`) or at the first
+    R nodes of given graphs (:meth:`node_values`, for :class:`~sb3_hepn.team_critic.TeamCritic`).
+    Subclasses set ``layout`` and ``use_sin`` and implement ``_readout(masked graph, R) -> (B, R, out)``."""
+
+    layout: GraphLayout
+    use_sin: bool
+
+    def _readout(self, graph: Graph, n_readout: int) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, part: Tensor) -> Tensor:
+        """``(B, layout.size) -> (B, out)``: the action mean or the normalised value at the ego."""
+        return self._readout(_masked_graph(part, self.layout, self.use_sin), 1)[:, 0]
+
+    def node_values(self, graph: Graph, n_readout: int) -> Tensor:
+        """``(B, n_readout, out)``: the outputs at the first ``n_readout`` nodes."""
+        return self._readout(_mask_graph(graph), n_readout)
+
+
 # ====================================================================== EGNN (flat, equivariant)
-class EGNNHead(nn.Module):
+class EGNNHead(_ReadoutHead):
     """One graph part -> flat EGN -> equivariant action or invariant value at the ego.
 
     ::
@@ -172,14 +192,6 @@ class EGNNHead(nn.Module):
                                        nn.Linear(hidden_dim, hidden_dim), nn.SiLU())
             self.phi_v = nn.Linear(hidden_dim, 1)
         self.last_auxiliary_loss: Tensor | None = None
-
-    def forward(self, part: Tensor) -> Tensor:
-        """``(B, layout.size) -> (B, n)`` action mean or ``(B, 1)`` normalised value."""
-        return self._readout(_masked_graph(part, self.layout, self.use_sin), 1)[:, 0]
-
-    def node_values(self, graph: Graph, n_readout: int) -> Tensor:
-        """``(B, n_readout, 1)``: the values at the first ``n_readout`` nodes (for :class:`TeamCritic`)."""
-        return self._readout(_mask_graph(graph), n_readout)
 
     def _readout(self, graph: Graph, n_readout: int) -> Tensor:
         """Outputs at the first R nodes of a masked graph: ``(B, R, n)`` actions or ``(B, R, 1)`` values."""
@@ -292,7 +304,7 @@ class MPNNLayer(nn.Module):
         return th.where(mask[..., None], H + self.phi_h(th.cat([H, m_agg], -1)), H)
 
 
-class GNNHead(nn.Module):
+class GNNHead(_ReadoutHead):
     """One graph part -> MPNN on raw coordinates -> ``Linear`` at the ego node.
 
     Node features ``[H, X flattened]`` (the ego-relative position and the velocity as plain
@@ -333,14 +345,6 @@ class GNNHead(nn.Module):
         nn.init.orthogonal_(self.head.weight, gain=out_gain)
         nn.init.zeros_(self.head.bias)
         self.last_auxiliary_loss: Tensor | None = None
-
-    def forward(self, part: Tensor) -> Tensor:
-        """``(B, layout.size) -> (B, out_dim)``."""
-        return self._readout(_masked_graph(part, self.layout, self.use_sin), 1)[:, 0]
-
-    def node_values(self, graph: Graph, n_readout: int) -> Tensor:
-        """``(B, n_readout, out_dim)``: the outputs at the first ``n_readout`` nodes (for :class:`TeamCritic`)."""
-        return self._readout(_mask_graph(graph), n_readout)
 
     def _readout(self, graph: Graph, n_readout: int) -> Tensor:
         X, H, w, mask = graph
