@@ -88,14 +88,15 @@ class BoundedSpaces:
         return self._bounds[bool(global_view)]
 
     def _row_bounds(self, global_view: bool) -> tuple[np.ndarray, np.ndarray]:
-        types, f = self._slot_types, self._fields
+        view, f = self._views[bool(global_view)], self._fields
+        types = view.layout.slot_types
         kinds = set(types) | {"agent"}
         position = {t: self.position_bound(t) for t in kinds}
         velocity = {t: self._velocity_bound(t)[0] for t in kinds}
         reach = np.array([position["agent"] + position[t] for t in types]).reshape(-1)  # (S,)
         if not global_view:
-            reach = np.minimum(reach, self._slot_range)
-        high = np.ones((len(types), self.observation_layout.slot_dim))  # present, type, cos, sin, extras
+            reach = np.minimum(reach, view.ranges)
+        high = np.ones((len(types), view.layout.slot_dim))  # present, type, cos, sin, extras
         low = np.zeros_like(high)
         low[:, f["rel_pos"]], high[:, f["rel_pos"]] = -reach[:, None], reach[:, None]
         vel = _widen(np.array([velocity[t] for t in types]).reshape(-1, 2))

@@ -15,7 +15,7 @@ spaces are finite boxes that follow from the arguments (:mod:`envs.bounds`).
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
@@ -38,6 +38,16 @@ from envs.validation import (
 )
 
 SPAWNS = ("disc", "half_plane")
+
+
+class SlotView(NamedTuple):
+    """The slot tables of one view (the local observation or the global state's rows)."""
+
+    layout: GraphLayout
+    nodes: np.ndarray       #: (N, S) node of each slot; with ``nearest``, the entity slots only
+    nearest: int | None     #: the agent slots hold the nearest this many agents, chosen each step
+    template: np.ndarray    #: (N, S, 1 + T) the constant leading fields: present = 1, type one-hot
+    ranges: np.ndarray      #: (S,) the observation range of each slot
 
 
 def sample_spawn(
@@ -78,6 +88,13 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         not exceed 1e6
     :param visual_range: agents (and obstacles) farther than this are not observed; positive
         or ``inf``
+    :param max_neighbours: ``None`` (default): an agent's observation has one slot per other
+        agent, in index order. An integer ``k`` in ``[1, 1024]``: only ``min(k, N - 1)`` agent
+        slots, holding its ``k`` nearest agents within ``visual_range``, nearest first (empty
+        slots last); the entity slots and the global state are unchanged. Observations then
+        have a size independent of ``N`` and a graph policy's cost per agent is O(k^2), not
+        O(N^2). Exact ties in distance (probability zero for continuous positions) are broken
+        by agent index
     :param spawn: ``"disc"`` (uniform in the disc of ``spawn_radius``) or ``"half_plane"``
         (the half of that disc in direction ``spawn_angle``, for generalisation tests)
     :param spawn_radius: radius of the start disc, positive
@@ -105,6 +122,7 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         dt: float = 0.1,
         v_max: float | tuple[float, float] = 1.0,
         visual_range: float = 1.0,
+        max_neighbours: int | None = None,
         spawn: str = "disc",
         spawn_radius: float = 1.0,
         spawn_angle: float = 0.0,
@@ -115,6 +133,8 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         self.dt = check_real("dt", dt)
         self.v_max = check_speed_box("v_max", v_max)
         self.visual_range = check_real("visual_range", visual_range, allow_inf=True)
+        self.max_neighbours = None if max_neighbours is None else check_int("max_neighbours", max_neighbours, 1,
+                                                                            MAX_AGENTS)
         self.spawn = check_choice("spawn", spawn, SPAWNS)
         self.spawn_radius = check_real("spawn_radius", spawn_radius)
         self.spawn_angle = check_real("spawn_angle", spawn_angle, SIGNED)
@@ -125,10 +145,10 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
 
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
         self.agents: list[str] = []
-        self._build_index_tables()
-        self.observation_layout = GraphLayout(self._slot_types, self.extra_names)
-        self._row_size = self.observation_layout.size
-        self.global_layout = GraphLayout(self._slot_types, self.extra_names)
+        self._fields = GraphLayout((), self.extra_names).offsets()
+        self._views = {False: self._slot_view(global_view=False), True: self._slot_view(global_view=True)}
+        self.observation_layout = self._views[False].layout
+        self.global_layout = self._views[True].layout
         act_space = spaces.Box(-self.v_max.astype(np.float32), self.v_max.astype(np.float32), dtype=np.float32)
         self.action_spaces = {a: act_space for a in self.possible_agents}
         self._build_spaces()
@@ -161,23 +181,25 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         self._build_spaces()
 
     # ------------------------------------------------------------------ tables
-    def _build_index_tables(self) -> None:
+    def _slot_view(self, global_view: bool) -> SlotView:
+        """The slot tables of the local observation (``global_view=False``) or of the global view."""
         n, e = self.n_agents, len(self.entity_types)
+        nearest = None if global_view or self.max_neighbours is None else min(self.max_neighbours, n - 1)
+        n_agent_slots = n - 1 if nearest is None else nearest
         k = np.arange(n - 1)
         others = k[None, :] + (k[None, :] >= np.arange(n)[:, None])  # (N, N-1): every j != i, in order
         entities = np.broadcast_to(np.arange(n, n + e), (n, e))
-        #: node index (agents first, then entities) of each ego's slots, (N, S)
-        self._slot_nodes = np.concatenate([others, entities], axis=1)
-        self._slot_types = ("agent",) * (n - 1) + tuple(self.entity_types)
-        node_types = ("agent",) * n + tuple(self.entity_types)
-        onehot = np.zeros((n + e, len(NODE_TYPES)))
-        onehot[np.arange(n + e), [NODE_TYPES.index(t) for t in node_types]] = 1.0
-        self._slot_onehot = onehot[self._slot_nodes]  # (N, S, T)
-        self._slot_range = np.array([self._range_of(t) for t in self._slot_types])  # (S,)
-        self._fields = GraphLayout(self._slot_types, self.extra_names).offsets()
-        #: the constant leading fields of every slot: present = 1 and the type one-hot
-        self._slot_template = np.concatenate([np.ones((n, n - 1 + e, 1)), self._slot_onehot], axis=-1)
-        self._slot_nodes = np.ascontiguousarray(self._slot_nodes)
+        types = ("agent",) * n_agent_slots + tuple(self.entity_types)
+        onehot = np.zeros((len(types), len(NODE_TYPES)))
+        onehot[np.arange(len(types)), [NODE_TYPES.index(t) for t in types]] = 1.0
+        return SlotView(
+            layout=GraphLayout(types, self.extra_names),
+            nodes=np.ascontiguousarray(np.concatenate([others, entities], axis=1) if nearest is None else entities),
+            nearest=nearest,
+            # the constant leading fields of every slot: present = 1 and the type one-hot
+            template=np.ascontiguousarray(np.broadcast_to(np.c_[np.ones(len(types)), onehot], (n, len(types),
+                                                                                                1 + len(NODE_TYPES)))),
+            ranges=np.array([self._range_of(t) for t in types]))
 
     def _range_of(self, node_type: str) -> float:
         """Observation range of a node type; agents and obstacles use ``visual_range``."""
@@ -319,14 +341,18 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
     # ------------------------------------------------------------------ observations
     def _observations(self, global_view: bool = False) -> np.ndarray:
         """``(N, layout.size)`` float32 rows for all agents (see :func:`envs.kernels.observe`)."""
-        n, f = self.n_agents, self._fields
-        out = np.empty((n, self._row_size), dtype=np.float32)
+        n, f, view = self.n_agents, self._fields, self._views[bool(global_view)]
+        nodes = view.nodes
+        if view.nearest is not None:  # this step's nearest agents, then the entities
+            near = kernels.nearest_agents(self.agent_positions, view.nearest, self.visual_range)
+            nodes = np.ascontiguousarray(np.concatenate([near, view.nodes], axis=1))
+        out = np.empty((n, view.layout.size), dtype=np.float32)
         dist = kernels.observe(self.agent_positions, self.agent_velocities, self.entity_positions,
-                               self.entity_velocities, self.agent_headings, self._slot_nodes,
-                               self._slot_template, self._slot_range, global_view, out)
+                               self.entity_velocities, self.agent_headings, nodes, view.template, view.ranges,
+                               global_view, out)
         if self.extra_names:
-            slots = out[:, EGO_DIM:].reshape(n, self.observation_layout.n_slots, -1)
-            visible = np.ones_like(dist) if global_view else (dist <= self._slot_range)
+            slots = out[:, EGO_DIM:].reshape(n, view.layout.n_slots, -1)
+            visible = np.ones_like(dist) if global_view else (dist <= view.ranges)
             slots[..., f["extra"]] = self._slot_extras(dist) * visible[..., None]
         return out
 
@@ -403,7 +429,8 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         return False
 
     def _slot_extras(self, dist: np.ndarray) -> np.ndarray:
-        """``(N, S, len(extra_names))`` task scalars per slot, from the ego-slot distances."""
+        """``(N, S, len(extra_names))`` task scalars per slot, from the ego-slot distances (the
+        entity slots are always the last ``len(entity_types)``; empty slots have distance ``inf``)."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ metric hooks

@@ -38,7 +38,8 @@ def observe(agent_pos, agent_vel, entity_pos, entity_vel, headings, slot_nodes, 
             global_view, out):
     """Fill ``out`` (N, 4 + S * D) with every agent's observation row (see envs.layout).
 
-    Node ``j`` of ``slot_nodes`` is agent ``j`` for ``j < N`` and entity ``j - N`` after.
+    Node ``j`` of ``slot_nodes`` is agent ``j`` for ``j < N`` and entity ``j - N`` after; ``-1``
+    marks an empty slot (all zeros, distance ``inf``).
 
     Per slot: ``slot_head`` (present, type one-hot), then rel_pos, vel, dist, cos, sin;
     fields after those (the task's extras) are left to the caller. A slot farther than its
@@ -56,6 +57,11 @@ def observe(agent_pos, agent_vel, entity_pos, entity_vel, headings, slot_nodes, 
         hx, hy = headings[i, 0], headings[i, 1]
         for k in range(s):
             j = slot_nodes[i, k]
+            if j < 0:  # an empty slot (fewer neighbours than slots)
+                dist[i, k] = np.inf
+                for f in range(d):
+                    out[i, 4 + k * d + f] = 0.0
+                continue
             pos, vel = (agent_pos, agent_vel) if j < n else (entity_pos, entity_vel)
             j = j if j < n else j - n
             rx = pos[j, 0] - agent_pos[i, 0]
@@ -81,6 +87,32 @@ def observe(agent_pos, agent_vel, entity_pos, entity_vel, headings, slot_nodes, 
                 out[i, base + h + 5] = 0.0
                 out[i, base + h + 6] = 0.0
     return dist
+
+
+@numba.njit(cache=True)
+def nearest_agents(positions, k, visual_range):
+    """Each agent's ``k`` nearest other agents within ``visual_range``, nearest first.
+
+    Ties in distance are broken by agent index (exact ties have probability zero for
+    continuous positions); a row with fewer than ``k`` agents in range ends in ``-1``.
+
+    :return: ``(N, k)`` int64 agent indices, ``-1`` for empty slots
+    """
+    n = positions.shape[0]
+    out = np.full((n, k), -1, dtype=np.int64)
+    dist = np.empty(n)
+    for i in range(n):
+        for j in range(n):
+            dx = positions[j, 0] - positions[i, 0]
+            dy = positions[j, 1] - positions[i, 1]
+            r = np.sqrt(dx * dx + dy * dy)
+            dist[j] = np.inf if (j == i or r > visual_range) else r
+        order = np.argsort(dist, kind="mergesort")  # stable: equal distances keep index order
+        for m in range(min(k, n)):
+            if dist[order[m]] == np.inf:
+                break
+            out[i, m] = order[m]
+    return out
 
 
 @numba.njit(cache=True)

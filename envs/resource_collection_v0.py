@@ -68,7 +68,6 @@ class ResourceCollectionEnv(SwarmEnv):
         self.pool_visual_range = check_real("pool_visual_range", pool_visual_range, allow_inf=True)
         self.entity_types = ("pool",) * self.n_pools + ("obstacle",) * self.n_obstacles
         super().__init__(**kwargs)
-        self._pool_slots = np.arange(self.n_agents - 1, self.n_agents - 1 + self.n_pools)
 
     def reward_bound(self) -> float:
         """``N (P + R) + alpha C_max + beta n_pools N``: each agent at most ``P + R`` from a pool,
@@ -146,7 +145,8 @@ class ResourceCollectionEnv(SwarmEnv):
 
     def _slot_extras(self, dist: np.ndarray) -> np.ndarray:
         extras = np.zeros((*dist.shape, 1))
-        nearest = self._pool_slots[np.argmin(dist[:, self._pool_slots], axis=1)]
+        first_pool = dist.shape[1] - len(self.entity_types)  # the entity slots come last, pools first
+        nearest = first_pool + np.argmin(dist[:, first_pool : first_pool + self.n_pools], axis=1)
         extras[np.arange(dist.shape[0]), nearest, 0] = 1.0
         return extras
 

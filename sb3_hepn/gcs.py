@@ -269,6 +269,12 @@ class GCSPolicy(MAPPOMlpPolicy):
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
     def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
+        critic_layout = self.layout.critic
+        if critic_layout is not None and critic_layout.slot_types.count("agent") != self.layout.actor.slot_types.count(
+                "agent"):
+            raise ValueError(
+                "GCS conditions each agent on every other agent's command, in agent order, so its local view "
+                "must hold one slot per other agent: train it on an env without max_neighbours")
         mlp_actor, critic = super()._build_actor_critic()  # MAPPO's MLPs; the actor's output layer is replaced
         body_dim = self._pi_arch[-1] if self._pi_arch else self.layout.actor.size
         actor = GCSActor(mlp_actor[0], body_dim, self.layout.actor, self.action_space, self.hidden_dim,

@@ -11,6 +11,7 @@ from stable_baselines3.common.utils import ConstantSchedule
 
 from envs.layout import GraphLayout, ObservationLayout
 from sb3_hepn import make_vec_env, symmetry
+from sb3_hepn.algos import ALGOS
 from sb3_hepn.common.esp import ESPPolicy
 from sb3_hepn.common.policies import MAPPOPolicy
 from sb3_hepn.nn.egn import mask_graph
@@ -251,3 +252,22 @@ def test_registry_and_bad_arguments(venv_obs) -> None:
         make_policy(EGNNPolicy, venv, n_layers=0)
     with pytest.raises(ValueError):
         make_policy(ESPPolicy, venv, consistency_coef=-1.0)
+
+
+# ---------------------------------------------------------------- max_neighbours
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_every_method_takes_nearest_neighbour_observations(algo: str) -> None:
+    """With ``max_neighbours`` the observation's size does not grow with N, and every method
+    trains on it, except GCS, which says why it cannot."""
+    sizes = {n: make_vec_env("pursuit", 2, dict(n_agents=n, max_neighbours=2)).layout.actor.size for n in (4, 7)}
+    assert sizes[4] == sizes[7]
+    venv = make_vec_env("pursuit", 2, dict(n_agents=7, max_neighbours=2), seed=0)
+    assert venv.layout.actor.slot_types == ("agent", "agent", "prey") and venv.layout.critic.n_slots == 7
+    spec = ALGOS[algo]
+    if algo == "gcs":
+        with pytest.raises(ValueError, match="max_neighbours"):
+            HEPNPPO(spec.policy, venv, n_steps=4, seed=0)
+        return
+    model = HEPNPPO(spec.policy, venv, n_steps=4, n_epochs=1, seed=0, **spec.fixed)
+    model.learn(2 * 4 * venv.num_envs)
+    assert model._n_updates == 2 and all(th.isfinite(p).all() for p in model.policy.parameters())

@@ -30,7 +30,7 @@ N_CASES = 300
 # valid draws of n_agents stop at 32 and its upper end is tested once, below
 ENGINE = {"n_agents": ("int", 1, 1024, 32), "max_cycles": ("int", 1, 10**6, 10**6), "dt": ("positive",),
           "v_max": ("speed",),
-          "visual_range": ("range",), "spawn": ("choice", ("disc", "half_plane")), "spawn_radius": ("positive",),
+          "visual_range": ("range",), "max_neighbours": ("optional_int", 1, 1024, 40), "spawn": ("choice", ("disc", "half_plane")), "spawn_radius": ("positive",),
           "spawn_angle": ("signed",), "render_mode": ("render",)}
 SPECS = {
     "rendezvous": {**ENGINE, "action_penalty": ("non_negative",)},
@@ -171,6 +171,14 @@ def _pools(kind: tuple) -> tuple[Callable, Callable]:
     name = kind[0]
     if name == "int":
         return _int_pool(*kind[1:])
+    if name == "optional_int":  # None is its documented default
+        valid, invalid = _int_pool(*kind[1:])
+
+        def not_optional_int(rng):
+            value = invalid(rng)
+            return "None" if value is None else value
+
+        return (lambda rng: None if rng.random() < 0.3 else valid(rng)), not_optional_int
     if name == "choice":
         return _choice_pool(kind[1], none_ok=False)
     if name == "render":  # "human" opens a figure every step: left to the rendering tests

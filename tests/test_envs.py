@@ -19,6 +19,9 @@ CONFIGS = [
     ("pursuit", dict(n_agents=2, prey_policy="static", terminate_on_capture=False)),
     ("resource_collection", dict(n_agents=4)),
     ("resource_collection", dict(n_agents=3, n_pools=3, n_obstacles=0, visual_range=0.6, pool_visual_range=1.0)),
+    ("rendezvous", dict(n_agents=7, max_neighbours=3, visual_range=0.8)),
+    ("pursuit", dict(n_agents=6, max_neighbours=2)),
+    ("resource_collection", dict(n_agents=5, max_neighbours=10)),
 ]
 
 
@@ -175,9 +178,14 @@ def test_truncation_at_max_cycles():
 # ---------------------------------------------------------------------- observations
 def _reference_slots(env, i, global_view=False):
     """Agent ``i``'s slots recomputed one by one from the exposed state."""
-    layout = env.observation_layout
+    layout = env.global_layout if global_view else env.observation_layout
     f = layout.offsets()
-    nodes = [("agent", env.agent_positions[j], env.agent_velocities[j]) for j in range(env.n_agents) if j != i]
+    others = [j for j in range(env.n_agents) if j != i]
+    if env.max_neighbours is not None and not global_view:  # the nearest k within range, nearest first
+        d = np.linalg.norm(env.agent_positions - env.agent_positions[i], axis=1)
+        others = sorted((j for j in others if d[j] <= env.visual_range), key=lambda j: d[j])[: env.max_neighbours]
+    nodes = [("agent", env.agent_positions[j], env.agent_velocities[j]) for j in others]
+    nodes += [("empty", None, None)] * (layout.slot_types.count("agent") - len(nodes))
     nodes += list(zip(env.entity_types, env.entity_positions, env.entity_velocities))
     ranges = {"agent": env.visual_range, "obstacle": env.visual_range,
               "prey": getattr(env, "prey_visual_range", None), "pool": getattr(env, "pool_visual_range", None)}
@@ -186,6 +194,8 @@ def _reference_slots(env, i, global_view=False):
     pool_d = [np.linalg.norm(p - x) for t, p, _ in nodes if t == "pool"]
     slots = np.zeros((layout.n_slots, layout.slot_dim))
     for k, (node_type, p, v) in enumerate(nodes):
+        if node_type == "empty":
+            continue
         rel = p - x
         d = np.linalg.norm(rel)
         if not global_view and d > ranges[node_type]:
@@ -202,9 +212,10 @@ def _reference_slots(env, i, global_view=False):
 
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("global_view", [False, True])
-def test_observation_matches_reference(task, global_view, rng):
+@pytest.mark.parametrize("max_neighbours", [None, 2])
+def test_observation_matches_reference(task, global_view, max_neighbours, rng):
     extra = {"pool_visual_range": 1.5} if task == "resource_collection" else {}
-    env = make_parallel_env(task, n_agents=5, visual_range=1.2, **extra)
+    env = make_parallel_env(task, n_agents=5, visual_range=1.2, max_neighbours=max_neighbours, **extra)
     env.reset(seed=1, options=_random_start(env, rng))
     env.step(dict(zip(env.agents, rng.uniform(-1, 1, (5, 2)))))
     if global_view:
@@ -212,13 +223,14 @@ def test_observation_matches_reference(task, global_view, rng):
     else:
         rows = np.stack(list(env.step(dict(zip(env.agents, rng.uniform(-1, 1, (5, 2)))))[0].values()))
     n_present = 0
+    layout = env.global_layout if global_view else env.observation_layout
     for i in range(5):
-        ego, slots = env.observation_layout.split(rows[i])
+        ego, slots = layout.split(rows[i])
         np.testing.assert_allclose(ego, np.r_[env.agent_positions[i], env.agent_velocities[i]], atol=1e-6)
         expected = _reference_slots(env, i, global_view)
         np.testing.assert_allclose(slots, expected, atol=1e-5)
         n_present += expected[:, 0].sum()
-    total = 5 * env.observation_layout.n_slots
+    total = 5 * layout.n_slots
     assert (n_present == total) if global_view else (0 < n_present < total)
 
 
@@ -236,9 +248,10 @@ def test_agent_outside_visual_range_does_not_change_observation(rng):
 # ---------------------------------------------------------------------- symmetry
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("reflect", [False, True])
-def test_rotating_a_configuration_rotates_the_next_step(task, reflect, rng):
+@pytest.mark.parametrize("max_neighbours", [None, 2])
+def test_rotating_a_configuration_rotates_the_next_step(task, reflect, max_neighbours, rng):
     kwargs = {"resource_collection": dict(pool_radius=0.5, collision_radius=0.4)}.get(task, {})
-    env = make_parallel_env(task, n_agents=5, v_max=(1.0, 0.8), **kwargs)
+    env = make_parallel_env(task, n_agents=5, v_max=(1.0, 0.8), max_neighbours=max_neighbours, **kwargs)
     entity_keys = [k for k in env.option_keys]
     f = env.observation_layout.offsets()
     for trial in range(5):
@@ -265,6 +278,23 @@ def test_rotating_a_configuration_rotates_the_next_step(task, reflect, rng):
         for name, sign in (("present", 1), ("dist", 1), ("cos", 1), ("sin", -1 if reflect else 1), ("extra", 1)):
             np.testing.assert_allclose(s1[..., f[name]], sign * s0[..., f[name]], atol=1e-5)
         np.testing.assert_allclose(s1[..., f["rel_pos"]], s0[..., f["rel_pos"]] @ q.T, atol=1e-5)
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_nearest_neighbour_rows_permute_with_the_agents(task, rng):
+    """With ``max_neighbours`` the slots are ordered by distance, not by agent index: relabelling
+    the agents permutes the observation rows and changes nothing else, bit for bit."""
+    env = make_parallel_env(task, n_agents=9, visual_range=0.9, max_neighbours=3)
+    counts = []
+    for trial in range(10):
+        start = _random_start(env, rng, spread=1.0)
+        start["agent_headings"] = rng.normal(size=(9, 2))
+        perm = rng.permutation(9)
+        relabelled = {k: (np.asarray(v)[perm] if k.startswith("agent") else v) for k, v in start.items()}
+        rows = [np.stack(list(env.reset(seed=trial, options=options)[0].values())) for options in (start, relabelled)]
+        np.testing.assert_array_equal(rows[1], rows[0][perm])
+        counts.append(rows[0][:, 4::env.observation_layout.slot_dim][:, :3].sum(1))  # present agent slots per row
+    assert np.min(counts) < 3 <= np.max(counts)  # both full and partly empty rows were tested
 
 
 # ---------------------------------------------------------------------- rendering

@@ -50,8 +50,9 @@ def _check_symmetry(policy, obs, q, t, rtol):
 
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("reflect", [False, True])
-def test_actor_equivariant_value_invariant_untrained(task, reflect):
-    venv, obs = _rows(task, visual_range=0.8)
+@pytest.mark.parametrize("max_neighbours", [None, 2])
+def test_actor_equivariant_value_invariant_untrained(task, reflect, max_neighbours):
+    venv, obs = _rows(task, n_agents=5, visual_range=0.8, max_neighbours=max_neighbours)
     policy = _model(venv).policy
     scramble_coord_weights(policy)
     g = torch.Generator().manual_seed(1)
@@ -114,6 +115,27 @@ def test_agent_outside_visual_range_does_not_move_the_ego_action():
             actions.append(policy.actor(rows[:, venv.layout.actor_slice]))
     assert torch.equal(actions[0][0], actions[1][0])  # bit for bit: the ego never saw agent 2
     assert not torch.allclose(actions[0][3], actions[1][3])  # agent 3, who now sees it, reacts
+
+
+def test_only_the_k_nearest_agents_move_the_ego_action():
+    """With ``max_neighbours=2`` an agent in visual range but not among the ego's 2 nearest has
+    no influence on the ego's action (bit for bit); once it comes nearer, it has."""
+    kwargs = dict(n_agents=4, visual_range=1.0, max_neighbours=2)
+    env = CentralisedCriticWrapper(make_parallel_env("rendezvous", **kwargs))
+    venv = make_vec_env("rendezvous", 1, kwargs)
+    policy = _model(venv).policy
+    scramble_coord_weights(policy)
+    start = dict(agent_positions=np.array([[0.0, 0.0], [0.3, 0.1], [0.8, -0.3], [-0.2, 0.4]]),
+                 agent_velocities=np.array([[0.2, 0.1], [0.0, 0.3], [0.5, -0.5], [0.1, 0.0]]))
+    actions = []
+    for shift in ([0.0, 0.0], [-0.1, 0.5], [-0.7, 0.25]):  # agent 2: third nearest, still third, then second
+        options = dict(start, agent_positions=start["agent_positions"] + np.array([[0, 0], [0, 0], shift, [0, 0]]))
+        obs, _ = env.reset(seed=0, options=options)
+        rows = torch.as_tensor(np.stack(list(obs.values())))
+        with torch.no_grad():
+            actions.append(policy.actor(rows[:, venv.layout.actor_slice]))
+    assert torch.equal(actions[0][0], actions[1][0])
+    assert not torch.allclose(actions[0][0], actions[2][0])
 
 
 def test_save_load_round_trip_is_exact(tmp_path):
