@@ -50,8 +50,8 @@ def pettingzoo_step(task: str, n: int):
     return step
 
 
-def vecenv_step(task: str, n: int, copies: int = 8):
-    venv = make_vec_env(task, n_envs=copies, env_kwargs=dict(n_agents=n), seed=0)
+def vecenv_step(task: str, n: int, copies: int = 8, neighbours: int | None = None):
+    venv = make_vec_env(task, n_envs=copies, env_kwargs=dict(n_agents=n, max_neighbours=neighbours), seed=0)
     venv.reset()
     actions = _action_pool(venv.num_envs)
     counter = iter(range(10**12))

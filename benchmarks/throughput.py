@@ -16,7 +16,11 @@ process) for ``--race-steps`` agent-steps; the target is the MLP's final 10-epis
 mean of team return, and each method's row gives the first env step and training second at
 which its own 10-episode moving mean reaches it.
 
-Run: ``python -m benchmarks.throughput [--agents 4 8 16 32] [--chunk-for egnn@32=1024] [--out]``
+Neighbours: at ``--neighbour-agents`` every method except GCS also runs on envs with
+``max_neighbours=--neighbours`` (each agent observes its k nearest agents only: an O(k^2) graph
+per agent); above ``--dense-max-agents`` the graph methods run with nearest neighbours only.
+
+Run: ``python -m benchmarks.throughput [--agents 4 8 16 32 64] [--neighbours 8] [--chunk-for egnn@32=1024] [--out]``
 """
 
 from __future__ import annotations
@@ -70,10 +74,16 @@ def chunk_for(method: str, n_agents: int, default: int, overrides: dict[tuple[st
     return overrides.get((method, n_agents), overrides.get((method, None), default))
 
 
+def is_dense_graph(method: str) -> bool:
+    """A method whose networks run on every pair of nodes of each graph (O(N^2) per agent)."""
+    return METHODS[method].policy is not None and METHODS[method].policy not in ("MlpPolicy", "ESPPolicy")
+
+
 def throughput_rows(methods: list[str], agents: list[int], memory_agents: list[int], copies: int, updates: int,
-                    chunk: int, overrides: dict[tuple[str, int | None], int],
-                    env_seconds: float) -> list[dict[str, Any]]:
-    """Measure env and training throughput for every method and N.
+                    chunk: int, overrides: dict[tuple[str, int | None], int], env_seconds: float,
+                    neighbours: int | None = None, neighbour_agents: list[int] | None = None,
+                    dense_max_agents: int | None = None) -> list[dict[str, Any]]:
+    """Measure env and training throughput for every method, N and neighbour setting.
 
     :param methods: keys of ``METHODS``
     :param agents: team sizes timed over ``updates`` updates after a warm-up update
@@ -83,32 +93,49 @@ def throughput_rows(methods: list[str], agents: list[int], memory_agents: list[i
     :param chunk: default gradient chunk (rows), ignored by ``sb3-mlp``
     :param overrides: per-method chunks, from :func:`parse_chunk_for`
     :param env_seconds: time per env-only measurement
-    :return: one dict per (N, method), in table order
+    :param neighbours: ``max_neighbours`` of the extra rows (``None``: no extra rows)
+    :param neighbour_agents: the team sizes that also get a row with ``max_neighbours=neighbours``
+    :param dense_max_agents: above this N the graph methods are not run with dense graphs (their
+        O(N^3) work per team step takes hours there); those cells are reported as skipped
+    :return: one dict per (N, neighbours, method), in table order
     """
     sizes = list(dict.fromkeys(agents + memory_agents))
+    settings = [(n, None) for n in sizes]
+    if neighbours is not None:
+        settings += [(n, neighbours) for n in neighbour_agents or []]
+    settings.sort(key=lambda s: (s[0], s[1] is not None))
     # env-only first, while no training process competes for the cores
-    env_rates = {n: _rate(vecenv_step("rendezvous", n, copies), copies * n, env_seconds) for n in sizes}
+    env_rates = {s: _rate(vecenv_step("rendezvous", s[0], copies, s[1]), copies * s[0], env_seconds) for s in settings}
     rows = []
-    for n in sizes:
+    for n, k in settings:
         first_only = n in memory_agents
         cells = {}
         for m in methods:
             c = chunk_for(m, n, chunk, overrides)
-            cell_args = argparse.Namespace(copies=copies, updates=0 if first_only else updates, chunk=c)
-            try:
-                cells[m] = _subprocess_cell(m, n, cell_args)
-            except subprocess.CalledProcessError as error:  # e.g. out of memory: keep the other cells
-                print(f"{m} N={n} failed (exit {error.returncode}):\n{error.stderr[-2000:]}", file=sys.stderr)
-                cells[m] = {"agent_steps_per_s": math.nan, "peak_gb": math.nan, "failed": True}
+            if k is None and dense_max_agents is not None and n > dense_max_agents and is_dense_graph(m):
+                cells[m] = {"agent_steps_per_s": math.nan, "peak_gb": math.nan, "failed": True, "skipped": True}
+            elif k is not None and m == "gcs":  # GCS needs every other agent's slot (it refuses max_neighbours)
+                continue
+            else:
+                cell_args = argparse.Namespace(copies=copies, updates=0 if first_only else updates, chunk=c,
+                                               neighbours=k)
+                try:
+                    cells[m] = _subprocess_cell(m, n, cell_args)
+                except subprocess.CalledProcessError as error:  # e.g. out of memory: keep the other cells
+                    print(f"{m} N={n} k={k} failed (exit {error.returncode}):\n{error.stderr[-2000:]}",
+                          file=sys.stderr)
+                    cells[m] = {"agent_steps_per_s": math.nan, "peak_gb": math.nan, "failed": True}
             cells[m]["chunk"] = None if METHODS[m].policy is None else c
             rate = cells[m]["agent_steps_per_s"]
-            print(f"{m:<10} N={n:<3} {rate:>10,.0f} agent-steps/s", file=sys.stderr, flush=True)
+            print(f"{m:<10} N={n:<3} k={k} {rate:>10,.0f} agent-steps/s", file=sys.stderr, flush=True)
         reference = cells.get("sb3-mlp", {}).get("agent_steps_per_s", math.nan)
         for m, c in cells.items():
-            rows.append({"method": m, "N": n, "timing": "first update" if first_only else f"{updates} after warm-up",
-                         "chunk": c["chunk"], "env_agent_steps_per_s": env_rates[n],
+            rows.append({"method": m, "N": n, "neighbours": k,
+                         "timing": "first update" if first_only else f"{updates} after warm-up",
+                         "chunk": c["chunk"], "env_agent_steps_per_s": env_rates[(n, k)],
                          "agent_steps_per_s": c["agent_steps_per_s"], "x_sb3_mlp": c["agent_steps_per_s"] / reference,
-                         "peak_gb": c["peak_gb"], "failed": c.get("failed", False)})
+                         "peak_gb": c["peak_gb"], "failed": c.get("failed", False),
+                         "skipped": c.get("skipped", False)})
     return rows
 
 
@@ -173,8 +200,8 @@ def race(methods: list[str], n_agents: int, visual_range: float, steps: int, see
 
 
 # --------------------------------------------------------------------- report
-def _num(x: float, fmt: str) -> str:
-    return "failed" if not math.isfinite(x) else format(x, fmt)
+def _num(x: float, fmt: str, skipped: bool = False) -> str:
+    return ("not run" if skipped else "failed") if not math.isfinite(x) else format(x, fmt)
 
 
 def format_report(rows: list[dict[str, Any]], race_rows: list[dict[str, Any]] | None, target: float | None,
@@ -189,13 +216,17 @@ def format_report(rows: list[dict[str, Any]], race_rows: list[dict[str, Any]] | 
     :return: markdown text
     """
     lines = [f"# Throughput\n\n{settings}\n",
-             "| method | N | timing | chunk | env agent-steps/s | train agent-steps/s | x sb3-mlp | peak GB |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| method | N | neighbours | timing | chunk | env agent-steps/s | train agent-steps/s | x sb3-mlp "
+             "| peak GB |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         chunk = "-" if r["chunk"] is None else str(r["chunk"])
         ratio = "-" if r["failed"] or not math.isfinite(r["x_sb3_mlp"]) else f"{r['x_sb3_mlp']:.3f}"
-        lines.append(f"| {r['method']} | {r['N']} | {r['timing']} | {chunk} | {r['env_agent_steps_per_s']:,.0f} | "
-                     f"{_num(r['agent_steps_per_s'], ',.0f')} | {ratio} | {_num(r['peak_gb'], '.2f')} |")
+        k = "all" if r.get("neighbours") is None else str(r["neighbours"])
+        skipped = r.get("skipped", False)
+        lines.append(f"| {r['method']} | {r['N']} | {k} | {r['timing']} | {chunk} | {r['env_agent_steps_per_s']:,.0f} | "
+                     f"{_num(r['agent_steps_per_s'], ',.0f', skipped)} | {ratio} | "
+                     f"{_num(r['peak_gb'], '.2f', skipped)} |")
     lines.append("\nMethods:\n")
     lines += [f"- `{m}`: {METHODS[m].description}" for m in dict.fromkeys(r["method"] for r in rows)]
     if race_rows is not None:
@@ -215,7 +246,13 @@ def format_report(rows: list[dict[str, Any]], race_rows: list[dict[str, Any]] | 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), choices=list(METHODS))
-    parser.add_argument("--agents", type=int, nargs="+", default=[4, 8, 16, 32], help="team sizes N")
+    parser.add_argument("--agents", type=int, nargs="+", default=[4, 8, 16, 32, 64], help="team sizes N")
+    parser.add_argument("--neighbours", type=int, default=8,
+                        help="max_neighbours of the extra rows at --neighbour-agents (0: no extra rows)")
+    parser.add_argument("--neighbour-agents", type=int, nargs="*", default=[16, 32, 64],
+                        help="team sizes that also get a row with max_neighbours=--neighbours")
+    parser.add_argument("--dense-max-agents", type=int, default=32,
+                        help="graph methods skip dense graphs above this N (O(N^3) work per team step)")
     parser.add_argument("--memory-agents", type=int, nargs="*", default=[32],
                         help="N timed over a single first update only (large N)")
     parser.add_argument("--copies", type=int, default=4, help="env copies per VecEnv")
@@ -241,7 +278,8 @@ def main(argv: list[str] | None = None) -> None:
 
     start = time.perf_counter()
     rows = throughput_rows(args.methods, args.agents, args.memory_agents, args.copies, args.updates, args.chunk,
-                           overrides, args.env_seconds)
+                           overrides, args.env_seconds, args.neighbours or None, args.neighbour_agents,
+                           args.dense_max_agents)
     race_methods = [m for m in args.methods if m in learning.METHODS]  # sb3-mlp, hepn-wide: no zoo config
     target, race_rows = (race(race_methods, args.race_agents, args.race_visual_range, args.race_steps, args.race_seed,
                               args.race_threads, args.smoke) if args.race_steps > 0 else (None, None))
@@ -251,7 +289,9 @@ def main(argv: list[str] | None = None) -> None:
     settings = (f"Rendezvous, {args.copies} copies, n_steps 200 per row, 1 full-batch minibatch, 5 epochs; training "
                 f"cells time {args.updates} update(s) after a warm-up update, except N in --memory-agents "
                 f"{args.memory_agents} (a single first update, warm-up included); each cell in its own process "
-                f"(torch 2 threads). Gradient chunk: {args.chunk} rows unless the chunk column says otherwise. Env: "
+                f"(torch 2 threads). Gradient chunk: {args.chunk} rows unless the chunk column says otherwise. "
+                f"Neighbours: `all` is the dense graph, k the env's max_neighbours=k; graph methods with dense graphs "
+                f"are not run above N = {args.dense_max_agents}, and GCS takes no max_neighbours. Env: "
                 f"the VecEnv alone with random actions, {args.env_seconds:g} s per N. Measured in one run of "
                 f"{time.perf_counter() - start:,.0f} s. Command: `python -m benchmarks.throughput {command}`")
     race_settings = (f"Rendezvous, N = {args.race_agents} agents, visual range {args.race_visual_range}, budget "

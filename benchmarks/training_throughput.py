@@ -39,14 +39,15 @@ METHODS: dict[str, Variant] = {
 }
 
 
-def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int | None) -> dict:
+def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int | None,
+             neighbours: int | None = None) -> dict:
     import torch
     from stable_baselines3 import PPO
 
     from sb3_hepn import HEPNPPO, make_vec_env
 
     torch.set_num_threads(2)
-    venv = make_vec_env("rendezvous", copies, dict(n_agents=n_agents), seed=0)
+    venv = make_vec_env("rendezvous", copies, dict(n_agents=n_agents, max_neighbours=neighbours), seed=0)
     rows = 200 * venv.num_envs
     variant = METHODS[method]
     if variant.policy is None:
@@ -62,7 +63,8 @@ def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int |
     seconds = time.perf_counter() - start
     updates = max(updates, 1)
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    return {"method": method, "N": n_agents, "agent_steps_per_s": updates * rows / seconds, "peak_gb": peak_gb}
+    return {"method": method, "N": n_agents, "neighbours": neighbours, "agent_steps_per_s": updates * rows / seconds,
+            "peak_gb": peak_gb}
 
 
 def _subprocess_cell(method: str, n_agents: int, args) -> dict:
@@ -70,6 +72,8 @@ def _subprocess_cell(method: str, n_agents: int, args) -> dict:
            "--copies", str(args.copies), "--updates", str(args.updates)]
     if args.chunk:
         cmd += ["--chunk", str(args.chunk)]
+    if getattr(args, "neighbours", None):
+        cmd += ["--neighbours", str(args.neighbours)]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -82,10 +86,12 @@ def main() -> None:
     parser.add_argument("--copies", type=int, default=4)
     parser.add_argument("--updates", type=int, default=1)
     parser.add_argument("--chunk", type=int, default=2048, help="HEPN gradient_chunk_size (rows)")
+    parser.add_argument("--neighbours", type=int, default=None, help="the env's max_neighbours (default: all)")
     parser.add_argument("--cell", nargs=2, metavar=("METHOD", "N"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.cell:
-        print(json.dumps(run_cell(args.cell[0], int(args.cell[1]), args.copies, args.updates, args.chunk)))
+        print(json.dumps(run_cell(args.cell[0], int(args.cell[1]), args.copies, args.updates, args.chunk,
+                                  args.neighbours)))
         return
 
     print(f"Rendezvous, {args.copies} copies, n_steps 200, 1 minibatch, 5 epochs; "

@@ -59,6 +59,7 @@ class GraphPolicy(MAPPOPolicy):
     """
 
     needs_raw_observations = True
+    trace_inference = True
 
     def __init__(
         self,

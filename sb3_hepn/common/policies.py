@@ -15,6 +15,7 @@ needs in ``policy_kwargs`` (``policy_kwargs=dict(layout=venv.layout)``).
 from __future__ import annotations
 
 import inspect
+import warnings
 from typing import Any, ClassVar
 
 import numpy as np
@@ -180,6 +181,7 @@ class MAPPOPolicy(ActorCriticPolicy):
             raise TypeError("_build_actor_critic must return two nn.Module instances (actor, critic)")
         self.actor = actor
         self.critic = critic
+        self._actor_traces = {}
         self.log_std = nn.Parameter(th.full((1,), self.log_std_init), requires_grad=True)
         self.value_norm = ValueNorm() if self.use_value_norm else None
         self._check_parameter_split()
@@ -242,11 +244,41 @@ class MAPPOPolicy(ActorCriticPolicy):
             self.value_norm.update(returns)
 
     # ------------------------------------------------------------------ networks
+    #: gradient-free actor calls (rollouts, ``predict``) run a TorchScript trace of the actor, one
+    #: per input shape: the same operations on the live parameters with half the per-call overhead
+    #: (measured: benchmarks/README.md). A subclass enables it where its actor's forward has no
+    #: branch on tensor values (tracing would freeze such a branch)
+    trace_inference: ClassVar[bool] = False
+
+    def _traced_actor(self, part: th.Tensor) -> th.Tensor:
+        """``self.actor(part)`` without gradients, through a trace cached by shape, dtype and device."""
+        key = (tuple(part.shape), part.dtype, part.device)
+        traced = self._actor_traces.get(key)
+        if traced is None:
+            with warnings.catch_warnings():  # a trace's own advice; the equivalence is tested
+                warnings.simplefilter("ignore", th.jit.TracerWarning)
+                warnings.filterwarnings("ignore", r".*torch\.jit\.trace", DeprecationWarning)
+                traced = self._actor_traces[key] = th.jit.trace(self.actor, part, check_trace=False)
+        if getattr(self.actor, "last_auxiliary_loss", None) is not None:
+            self.actor.last_auxiliary_loss = None  # as the module itself leaves it without gradients
+        return traced(part)
+
+    def _apply(self, fn, *args, **kwargs):
+        self._actor_traces: dict = {}  # traces hold the tensors they were built with: rebuild after .to()
+        return super()._apply(fn, *args, **kwargs)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**super().__getstate__(), "_actor_traces": {}}  # traces are a cache: never pickled
+
     def _features(self, obs: PyTorchObs) -> th.Tensor:
         return self.extract_features(obs, self.features_extractor)  # type: ignore[return-value]
 
     def _mean_actions(self, features: th.Tensor) -> th.Tensor:
-        mean = self.actor(features[:, self._actor_slice])
+        part = features[:, self._actor_slice]
+        if self.trace_inference and not th.is_grad_enabled():
+            mean = self._traced_actor(part)
+        else:
+            mean = self.actor(part)
         if mean.shape != (features.shape[0], self.action_dim):
             raise ValueError(f"the actor must return (B, {self.action_dim}) means, got {tuple(mean.shape)}")
         return mean
