@@ -75,8 +75,13 @@ def chunk_for(method: str, n_agents: int, default: int, overrides: dict[tuple[st
 
 
 def is_dense_graph(method: str) -> bool:
-    """A method whose networks run on every pair of nodes of each graph (O(N^2) per agent)."""
-    return METHODS[method].policy is not None and METHODS[method].policy not in ("MlpPolicy", "ESPPolicy")
+    """A graph policy (HEPN, EGNN, GNN): its networks run on every pair of nodes of each agent's
+    graph, O(N^2) per agent (GCS's generator is O(N^2) per team, O(N) per agent)."""
+    from sb3_hepn import HEPNPPO
+    from sb3_hepn.policies import GraphPolicy
+
+    policy = METHODS[method].policy
+    return policy is not None and issubclass(HEPNPPO.policy_aliases[policy], GraphPolicy)
 
 
 def throughput_rows(methods: list[str], agents: list[int], memory_agents: list[int], copies: int, updates: int,

@@ -57,14 +57,14 @@ def test_rows_memory_sizes_and_failures(monkeypatch):
                      ("gcs", 4, 3, 2048, None),
                      ("sb3-mlp", 32, 0, 2048, None), ("egnn", 32, 0, 1024, None), ("gnn", 32, 0, 2048, None),
                      ("gcs", 32, 0, 2048, None),
-                     ("sb3-mlp", 64, 3, 2048, None),  # the dense graph methods are not run at N = 64
+                     ("sb3-mlp", 64, 3, 2048, None), ("gcs", 64, 3, 2048, None),  # not the dense graph methods
                      ("sb3-mlp", 64, 3, 2048, 8), ("egnn", 64, 3, 2048, 8), ("gnn", 64, 3, 2048, 8)]  # nor GCS with k
     egnn32 = rows[5]
     assert (egnn32["method"], egnn32["N"], egnn32["timing"], egnn32["chunk"], egnn32["x_sb3_mlp"]) == \
         ("egnn", 32, "first update", 1024, 0.5)
     assert rows[0]["chunk"] is None and rows[2]["failed"] and math.isnan(rows[2]["agent_steps_per_s"])
     assert [(r["method"], r["skipped"]) for r in rows[8:12]] == [("sb3-mlp", False), ("egnn", True), ("gnn", True),
-                                                                ("gcs", True)]
+                                                                ("gcs", False)]
     assert [(r["method"], r["neighbours"]) for r in rows[12:]] == [("sb3-mlp", 8), ("egnn", 8), ("gnn", 8)]
     text = throughput.format_report(rows, None, None, "s", "r")
     assert "| gnn | 4 | all | 3 after warm-up | 2048 | 1,000 | failed | - | failed |" in text
