@@ -229,8 +229,8 @@ def format_report(rows: list[dict[str, Any]], race_rows: list[dict[str, Any]] | 
         ratio = "-" if r["failed"] or not math.isfinite(r["x_sb3_mlp"]) else f"{r['x_sb3_mlp']:.3f}"
         k = "all" if r.get("neighbours") is None else str(r["neighbours"])
         skipped = r.get("skipped", False)
-        lines.append(f"| {r['method']} | {r['N']} | {k} | {r['timing']} | {chunk} | {r['env_agent_steps_per_s']:,.0f} | "
-                     f"{_num(r['agent_steps_per_s'], ',.0f', skipped)} | {ratio} | "
+        lines.append(f"| {r['method']} | {r['N']} | {k} | {r['timing']} | {chunk} | "
+                     f"{r['env_agent_steps_per_s']:,.0f} | {_num(r['agent_steps_per_s'], ',.0f', skipped)} | {ratio} | "
                      f"{_num(r['peak_gb'], '.2f', skipped)} |")
     lines.append("\nMethods:\n")
     lines += [f"- `{m}`: {METHODS[m].description}" for m in dict.fromkeys(r["method"] for r in rows)]

@@ -30,7 +30,8 @@ N_CASES = 300
 # valid draws of n_agents stop at 32 and its upper end is tested once, below
 ENGINE = {"n_agents": ("int", 1, 1024, 32), "max_cycles": ("int", 1, 10**6, 10**6), "dt": ("positive",),
           "v_max": ("speed",),
-          "visual_range": ("range",), "max_neighbours": ("optional_int", 1, 1024, 40), "spawn": ("choice", ("disc", "half_plane")), "spawn_radius": ("positive",),
+          "visual_range": ("range",), "max_neighbours": ("optional_int", 1, 1024, 40),
+          "spawn": ("choice", ("disc", "half_plane")), "spawn_radius": ("positive",),
           "spawn_angle": ("signed",), "render_mode": ("render",)}
 SPECS = {
     "rendezvous": {**ENGINE, "action_penalty": ("non_negative",)},
