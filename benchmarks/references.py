@@ -12,13 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from envs import TASKS, make_parallel_env
-from envs.references import REFERENCES, Centroid, Chase, LocalCentroid, UniformRandom, run_episode
+from envs.references import REFERENCES, Centroid, Chase, LocalCentroid, NearestPool, UniformRandom, run_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the policies shown per task: the reference first, then the others worth comparing
 POLICIES = {"rendezvous": {"centroid (reference)": Centroid, "local centroid (decentralised)": LocalCentroid},
             "pursuit": {"chase (reference)": Chase},
-            "resource_collection": {"assign and go (reference)": REFERENCES["resource_collection"]}}
+            "resource_collection": {"assign and go (reference)": REFERENCES["resource_collection"],
+                                    "nearest pool (no agreement)": NearestPool}}
 
 
 def table(agents: list[int], episodes: int) -> str:

@@ -11,7 +11,8 @@ scores 1.0 in ``(R - R_random) / (R_reference - R_random)``:
   closing in on it from evenly spread directions first captures it later, at N = 4);
 - Resource Collection, :class:`AssignAndGo`: a balanced assignment of agents to pools (minimum
   total distance, pool loads differing by at most one, solved exactly), each agent heading for
-  its own spot near its pool's centre, with repulsion from obstacles and other agents.
+  its own spot near its pool's centre, with repulsion from obstacles and other agents;
+  :class:`NearestPool` is the same without the agreement (each agent takes its nearest pool).
 
 A reference is an object with ``reset(env)`` (at the start of every episode) and
 ``act(env) -> (N, 2)``; :func:`run_episode` plays one episode with it. Commands keep their
@@ -148,9 +149,13 @@ class AssignAndGo:
         self.spacing, self.margin, self.push = spacing, margin, push
         self.spots: np.ndarray | None = None
 
+    def assign(self, distances: np.ndarray) -> np.ndarray:
+        """Each agent's pool from the ``(N, pools)`` distances: the balanced assignment."""
+        return balanced_assignment(distances)
+
     def reset(self, env: Any) -> None:
         positions, pools = env.agent_positions, env.pool_positions
-        pool = balanced_assignment(np.linalg.norm(positions[:, None] - pools[None], axis=-1))
+        pool = self.assign(np.linalg.norm(positions[:, None] - pools[None], axis=-1))
         spots = pools[pool].copy()
         for r in np.unique(pool):
             members = np.flatnonzero(pool == r)
@@ -190,6 +195,14 @@ class AssignAndGo:
         push = np.where(near, (reach - distance) / (reach - env.collision_radius / 2) / np.maximum(distance, 1e-9), 0.0)
         velocity = velocity + self.push * env.v_max.min() * (push[..., None] * away).sum(1)
         return _into_box(velocity, env.v_max)
+
+
+class NearestPool(AssignAndGo):
+    """Resource Collection without agreement: :class:`AssignAndGo`, but each agent takes its
+    nearest pool, whatever the others do (what a policy that ignores the balance term does best)."""
+
+    def assign(self, distances: np.ndarray) -> np.ndarray:
+        return np.argmin(distances, axis=1)
 
 
 #: the reference of each task (the normalised score's 1.0)

@@ -14,6 +14,7 @@ from envs.references import (
     Centroid,
     Chase,
     LocalCentroid,
+    NearestPool,
     UniformRandom,
     balanced_assignment,
     hungarian,
@@ -91,6 +92,26 @@ def test_assign_and_go_spots_are_balanced_apart_and_inside_the_pools(rng) -> Non
         assert counts.max() - counts.min() <= 1
         gaps = np.linalg.norm(policy.spots[:, None] - policy.spots[None], axis=-1)[np.triu_indices(n, 1)]
         assert np.all(gaps >= env.collision_radius)
+
+
+def test_nearest_pool_ignores_the_others_and_pays_for_it_in_balance(rng) -> None:
+    """Each agent takes its own nearest pool (so the loads may differ by more than one), and on
+    the default task the balance term makes that far worse than the reference's agreement, while
+    without the balance term the two are alike."""
+    env = make_parallel_env("resource_collection", n_agents=7, n_pools=3)
+    env.reset(seed=int(rng.integers(1000)))
+    policy = NearestPool()
+    policy.reset(env)
+    distances = np.linalg.norm(env.agent_positions[:, None] - env.pool_positions[None], axis=-1)
+    spot_pool = np.linalg.norm(policy.spots[:, None] - env.pool_positions[None], axis=-1).argmin(1)
+    np.testing.assert_array_equal(spot_pool, distances.argmin(1))
+    seeds = range(300, 310)
+    returns = {}
+    for beta in (1.0, 0.0):
+        env = make_parallel_env("resource_collection", n_agents=4, balance_penalty=beta)
+        returns[beta] = [np.mean([run_episode(env, cls(), s) for s in seeds]) for cls in (AssignAndGo, NearestPool)]
+    assert returns[1.0][1] < 2 * returns[1.0][0]  # returns are negative: at least twice the cost
+    assert returns[0.0][1] == pytest.approx(returns[0.0][0], rel=0.3)
 
 
 @pytest.mark.parametrize("task", TASKS)
