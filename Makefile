@@ -13,7 +13,7 @@ PYTEST_ARGS ?=
 
 MODEL ?=
 EPISODES ?= 20
-BENCH_ARGS ?= --steps 150000 --seeds 0 1 2 --half-plane --transfer-factor 2  # the run in results/learning.md
+BENCH_ARGS ?= --workers 1  # e.g. --only-tasks pursuit --only-n-agents 4 (a part of the grid)
 
 .PHONY: install test lint train eval bench clean
 
@@ -40,7 +40,7 @@ eval: $(STAMP)
 	$(PY) -m sb3_hepn eval --model $(MODEL) --episodes $(EPISODES)
 
 bench: $(STAMP)
-	$(PY) -m benchmarks.learning $(BENCH_ARGS)
+	$(PY) -m benchmarks.learning --grid benchmarks/grid.yml --out results/grid $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

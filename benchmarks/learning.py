@@ -17,7 +17,11 @@ Outputs: ``learning.csv`` (every episode of every run), ``learning.md`` (per tas
 final team return mean and std over seeds, env steps to reach the MLP's final mean return,
 and the generalisation columns) and ``learning_<task>.png`` (mean curves, shaded spread).
 
-Run: ``python -m benchmarks.learning --steps 50000 --seeds 0 1 2`` (``make bench``).
+Run: ``python -m benchmarks.learning --grid benchmarks/grid.yml --out results/grid`` (``make bench``):
+the grid of the spec file (per task: budget, visual range; team sizes, methods and seeds per
+method), reported over every finished cell of the spec; ``--only-tasks``, ``--only-methods``
+and ``--only-n-agents`` run a part of it. Without ``--grid`` the grid is given by the options
+(``--tasks``, ``--methods``, ``--seeds``, ``--steps``, ...).
 """
 
 from __future__ import annotations
@@ -41,6 +45,42 @@ from sb3_hepn.algos import ALGOS
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = tuple(ALGOS)
+
+
+def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]]:
+    """The cells of a grid spec (``benchmarks/grid.yml``: ``defaults`` and one entry per task).
+
+    :param spec: the spec, as ``yaml.safe_load`` reads it; a task's entry may override any default
+    :param smoke: tiny networks and rollouts in every cell
+    :return: one cell per (task, N, method, seed), in that order
+    :raises ValueError: an unknown task, method or key, or a missing budget
+    """
+    known = {"n_agents", "methods", "seeds", "half_plane", "transfer_factor", "eval_episodes", "steps", "visual_range"}
+    defaults = spec.get("defaults", {})
+    cells = []
+    for task, entry in spec.get("tasks", {}).items():
+        settings = {**defaults, **(entry or {})}
+        unknown = sorted(set(settings) - known)
+        if task not in TASKS or unknown or "steps" not in settings:
+            raise ValueError(f"grid spec, task {task!r}: unknown task, unknown keys {unknown} or no 'steps'")
+        bad = sorted(set(settings["methods"]) - set(METHODS))
+        if bad:
+            raise ValueError(f"grid spec, task {task!r}: unknown methods {bad}; expected some of {list(METHODS)}")
+        seeds = settings["seeds"]
+        for n in settings["n_agents"]:
+            for method in settings["methods"]:
+                for seed in seeds.get(method, seeds.get("other", [])) if isinstance(seeds, dict) else seeds:
+                    cells.append(dict(task=task, method=method, seed=int(seed), steps=int(settings["steps"]),
+                                      n_agents=int(n), visual_range=float(settings.get("visual_range", 1.0)),
+                                      half_plane=bool(settings.get("half_plane", False)),
+                                      transfer_agents=int(settings.get("transfer_factor", 2)) * int(n),
+                                      eval_episodes=int(settings.get("eval_episodes", 10)), smoke=smoke))
+    return cells
+
+
+def finished_cells(cells: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:
+    """The cells of ``cells`` with a stored result of the same settings in ``out/cells``."""
+    return [c for c in cells if _finished(out / "cells", c)]
 
 
 def cell_name(cell: dict[str, Any]) -> str:
@@ -316,19 +356,36 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--retries", type=int, default=2)
     parser.add_argument("--smoke", action="store_true", help="tiny networks and rollouts (a quick end-to-end check)")
     parser.add_argument("--out", default=str(ROOT / "results"))
+    parser.add_argument("--grid", default=None, help="a grid spec (benchmarks/grid.yml); replaces the options above")
+    parser.add_argument("--only-tasks", nargs="+", default=None, help="with --grid: run only these tasks' cells")
+    parser.add_argument("--only-methods", nargs="+", default=None, help="with --grid: run only these methods' cells")
+    parser.add_argument("--only-n-agents", nargs="+", type=int, default=None, help="with --grid: only these N")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    cells = [dict(task=t, method=m, seed=s, steps=args.steps, n_agents=n, visual_range=args.visual_range,
-                  half_plane=args.half_plane, transfer_agents=args.transfer_factor * n,
-                  eval_episodes=args.eval_episodes, smoke=args.smoke)
-             for t in args.tasks for n in args.n_agents for m in args.methods for s in args.seeds]
-    run_grid(cells, out, args.backend, args.workers, args.retries)
-    settings = (f"N = {args.n_agents} agents, visual range {args.visual_range}, budget {args.steps:,} agent-steps "
-                f"per run, seeds {args.seeds}, "
-                f"{'half-plane start (angle 0), mirrored test at angle pi' if args.half_plane else 'disc start'}, "
-                f"transfer to {args.transfer_factor} N. Command: `python -m benchmarks.learning "
-                f"{' '.join(argv) if argv is not None else ' '.join(os.sys.argv[1:])}`")
-    print(report(cells, out, settings))
+    command = f"python -m benchmarks.learning {' '.join(argv) if argv is not None else ' '.join(os.sys.argv[1:])}"
+    if args.grid:
+        import yaml
+
+        cells = grid_cells(yaml.safe_load(Path(args.grid).read_text()), args.smoke)
+        todo = [c for c in cells if (args.only_tasks is None or c["task"] in args.only_tasks)
+                and (args.only_methods is None or c["method"] in args.only_methods)
+                and (args.only_n_agents is None or c["n_agents"] in args.only_n_agents)]
+        run_grid(todo, out, args.backend, args.workers, args.retries)
+        cells = finished_cells(cells, out)  # the report covers every finished cell of the spec
+        settings = (f"The grid of `{args.grid}` (each task's budget and visual range, seeds per method, "
+                    f"half-plane start and mirrored test, transfer to 2 N); the cells finished so far: "
+                    f"{len(cells)}. Command: `{command}`")
+    else:
+        cells = [dict(task=t, method=m, seed=s, steps=args.steps, n_agents=n, visual_range=args.visual_range,
+                      half_plane=args.half_plane, transfer_agents=args.transfer_factor * n,
+                      eval_episodes=args.eval_episodes, smoke=args.smoke)
+                 for t in args.tasks for n in args.n_agents for m in args.methods for s in args.seeds]
+        run_grid(cells, out, args.backend, args.workers, args.retries)
+        settings = (f"N = {args.n_agents} agents, visual range {args.visual_range}, budget {args.steps:,} agent-steps "
+                    f"per run, seeds {args.seeds}, "
+                    f"{'half-plane start (angle 0), mirrored test at angle pi' if args.half_plane else 'disc start'}, "
+                    f"transfer to {args.transfer_factor} N. Command: `{command}`")
+    print(report(cells, out, settings) if cells else "no finished cell yet")
 
 
 if __name__ == "__main__":

@@ -53,3 +53,46 @@ def test_ray_grid_on_a_local_instance(tmp_path, monkeypatch):
     results = [json.loads(p.read_text()) for p in sorted((tmp_path / "cells").glob("*.json"))]
     assert [r["method"] for r in results] == ["egnn", "mlp"]
     assert all(r["in_dist"]["episodes"] == 1 for r in results)
+
+
+SPEC = """
+defaults:
+  n_agents: [3]
+  methods: [mlp, hepn]
+  seeds: {hepn: [0, 1], other: [0]}
+  half_plane: true
+  transfer_factor: 2
+  eval_episodes: 1
+tasks:
+  pursuit: {steps: 192, visual_range: 1.0}
+"""
+
+
+def test_grid_spec_expands_per_task_and_method():
+    import yaml
+
+    cells = learning.grid_cells(yaml.safe_load(SPEC))
+    assert [(c["method"], c["seed"]) for c in cells] == [("mlp", 0), ("hepn", 0), ("hepn", 1)]
+    assert all(c["transfer_agents"] == 6 and c["visual_range"] == 1.0 and c["half_plane"] for c in cells)
+    shipped = learning.grid_cells(yaml.safe_load((learning.ROOT / "benchmarks" / "grid.yml").read_text()))
+    by_task = {c["task"]: c for c in shipped}
+    assert by_task["rendezvous"]["visual_range"] == 2.0 and by_task["pursuit"]["steps"] == 500_000
+    assert sum(c["method"] == "hepn" for c in shipped) == 3 * 2 * 5  # 3 tasks, N = 4 and 8, 5 seeds
+    assert sum(c["method"] == "gnn" for c in shipped) == 3 * 2 * 3
+    for bad in ("tasks: {chess: {steps: 1}}", "tasks: {pursuit: {visual_range: 1.0}}",
+                "tasks: {pursuit: {steps: 1, methods: [ppo]}}", "tasks: {pursuit: {steps: 1, colour: red}}"):
+        with pytest.raises(ValueError, match="grid spec"):
+            learning.grid_cells(yaml.safe_load(bad))
+
+
+def test_grid_command_runs_a_part_and_reports_every_finished_cell(tmp_path, capsys):
+    spec = tmp_path / "grid.yml"
+    spec.write_text(SPEC)
+    args = ["--grid", str(spec), "--out", str(tmp_path), "--workers", "1", "--smoke"]
+    learning.main([*args, "--only-methods", "mlp"])
+    out = capsys.readouterr().out
+    assert "0 cells done, 1 to run" in out and "| mlp |" in out and "| hepn |" not in out
+    learning.main(args)  # the rest, and a report of all three
+    out = capsys.readouterr().out
+    assert "1 cells done, 2 to run" in out and "| mlp |" in out and "| hepn |" in out
+    assert "Seeds [0, 1]" in (tmp_path / "learning.md").read_text()
