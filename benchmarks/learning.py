@@ -360,6 +360,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--only-tasks", nargs="+", default=None, help="with --grid: run only these tasks' cells")
     parser.add_argument("--only-methods", nargs="+", default=None, help="with --grid: run only these methods' cells")
     parser.add_argument("--only-n-agents", nargs="+", type=int, default=None, help="with --grid: only these N")
+    parser.add_argument("--report-only", action="store_true", help="with --grid: run nothing, rebuild the report")
     args = parser.parse_args(argv)
     out = Path(args.out)
     command = f"python -m benchmarks.learning {' '.join(argv) if argv is not None else ' '.join(os.sys.argv[1:])}"
@@ -367,7 +368,7 @@ def main(argv: list[str] | None = None) -> None:
         import yaml
 
         cells = grid_cells(yaml.safe_load(Path(args.grid).read_text()), args.smoke)
-        todo = [c for c in cells if (args.only_tasks is None or c["task"] in args.only_tasks)
+        todo = [c for c in cells if not args.report_only and (args.only_tasks is None or c["task"] in args.only_tasks)
                 and (args.only_methods is None or c["method"] in args.only_methods)
                 and (args.only_n_agents is None or c["n_agents"] in args.only_n_agents)]
         run_grid(todo, out, args.backend, args.workers, args.retries)
