@@ -326,8 +326,8 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float 
         fig.tight_layout()
         fig.savefig(out / f"learning_{task}_N{n}.png", dpi=100)
         plt.close(fig)
-        seeds = sorted({r["seed"] for r in rows})
-        lines.append(f"\n## {task}, N = {n}\n\nSeeds {seeds}. Scores: deterministic policy after training, mean ± "
+        seeds = ", ".join(f"{m} {sorted(r['seed'] for r in rs)}" for m, rs in by_method.items())
+        lines.append(f"\n## {task}, N = {n}\n\nSeeds: {seeds}. Scores: deterministic policy after training, mean ± "
                      f"std over seeds. Steps and seconds: first point where the seed-mean training curve reaches "
                      f"{target} or the best level every method reaches ({common:.2f}).\n")
         lines.append(f"| method | final score | final team return | env steps to {target} | seconds to {target} | "

@@ -95,7 +95,7 @@ def test_grid_command_runs_a_part_and_reports_every_finished_cell(tmp_path, caps
     learning.main(args)  # the rest, and a report of all three
     out = capsys.readouterr().out
     assert "1 cells done, 2 to run" in out and "| mlp |" in out and "| hepn |" in out
-    assert "Seeds [0, 1]" in (tmp_path / "learning.md").read_text()
+    assert "Seeds: mlp [0], hepn [0, 1]." in (tmp_path / "learning.md").read_text()
     (tmp_path / "learning.md").unlink()
     learning.main([*args, "--report-only"])
     assert "0 cells done, 0 to run" in capsys.readouterr().out and "| hepn |" in (tmp_path / "learning.md").read_text()
