@@ -269,9 +269,7 @@ class GCSPolicy(MAPPOMlpPolicy):
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
     def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
-        critic_layout = self.layout.critic
-        if critic_layout is not None and critic_layout.slot_types.count("agent") != self.layout.actor.slot_types.count(
-                "agent"):
+        if self.layout.critic is not None and team_size_of(self.layout.critic) != team_size_of(self.layout.actor):
             raise ValueError(
                 "GCS conditions each agent on every other agent's command, in agent order, so its local view "
                 "must hold one slot per other agent: train it on an env without max_neighbours")

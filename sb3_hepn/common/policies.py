@@ -264,7 +264,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         return traced(part)
 
     def _apply(self, fn, *args, **kwargs):
-        self._actor_traces: dict = {}  # traces hold the tensors they were built with: rebuild after .to()
+        self._actor_traces = {}  # traces hold the tensors they were built with: rebuild after .to()
         return super()._apply(fn, *args, **kwargs)
 
     def __getstate__(self) -> dict[str, Any]:
