@@ -12,29 +12,44 @@ from pathlib import Path
 import numpy as np
 
 from envs import TASKS, make_parallel_env
-from envs.references import REFERENCES, Centroid, Chase, LocalCentroid, NearestPool, UniformRandom, run_episode
+from envs.references import (
+    REFERENCES,
+    Centroid,
+    Chase,
+    LocalAssignAndGo,
+    LocalCentroid,
+    NearestPool,
+    UniformRandom,
+    run_episode,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the policies shown per task: the reference first, then the others worth comparing
-POLICIES = {"rendezvous": {"centroid (reference)": Centroid, "local centroid (decentralised)": LocalCentroid},
-            "pursuit": {"chase (reference)": Chase},
-            "resource_collection": {"assign and go (reference)": REFERENCES["resource_collection"],
-                                    "nearest pool (no agreement)": NearestPool}}
+#: the policies shown per task, the reference first, each with the env arguments it is played at
+#: (the decentralised ones depend on the visual range: they are shown at 1.0 and 2.0)
+POLICIES = {"rendezvous": {"centroid (reference)": (Centroid, {}),
+                           "local centroid (decentralised)": (LocalCentroid, {}),
+                           "local centroid (decentralised), visual range 2.0": (LocalCentroid, {"visual_range": 2.0})},
+            "pursuit": {"chase (reference)": (Chase, {})},
+            "resource_collection": {
+                "assign and go (reference)": (REFERENCES["resource_collection"], {}),
+                "nearest pool (no agreement)": (NearestPool, {}),
+                "local assign and go (decentralised)": (LocalAssignAndGo, {}),
+                "local assign and go (decentralised), visual range 2.0": (LocalAssignAndGo, {"visual_range": 2.0})}}
 
 
 def table(agents: list[int], episodes: int) -> str:
     lines = ["# Scripted references", "",
              f"Team return per episode, mean ± std over {episodes} episodes (seeds 10000 + k), each task at its "
-             f"default settings (visual range 1.0, 200 steps). Command: `python -m benchmarks.references "
+             f"default settings (visual range 1.0, 200 steps) unless the row says otherwise. Command: `python -m benchmarks.references "
              f"--episodes {episodes}`.", "",
              "| task | policy | " + " | ".join(f"N = {n}" for n in agents) + " |",
              "|---|---|" + "---|" * len(agents)]
     for task in TASKS:
-        rows = {**POLICIES[task], "uniformly random": None}
-        for name, cls in rows.items():
+        rows = {**POLICIES[task], "uniformly random": (None, {})}
+        for name, (cls, env_kwargs) in rows.items():
             cells = []
             for n in agents:
-                env = make_parallel_env(task, n_agents=n)
+                env = make_parallel_env(task, n_agents=n, **env_kwargs)
                 seeds = range(10_000, 10_000 + episodes)
                 returns = [run_episode(env, cls() if cls else UniformRandom(s), s) for s in seeds]
                 cells.append(f"{np.mean(returns):.1f} ± {np.std(returns):.1f}")

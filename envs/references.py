@@ -12,7 +12,8 @@ scores 1.0 in ``(R - R_random) / (R_reference - R_random)``:
 - Resource Collection, :class:`AssignAndGo`: a balanced assignment of agents to pools (minimum
   total distance, pool loads differing by at most one, solved exactly), each agent heading for
   its own spot near its pool's centre, with repulsion from obstacles and other agents;
-  :class:`NearestPool` is the same without the agreement (each agent takes its nearest pool).
+  :class:`NearestPool` is the same without the agreement (each agent takes its nearest pool),
+  :class:`LocalAssignAndGo` its decentralised variant (the assignment of the agents each one sees).
 
 A reference is an object with ``reset(env)`` (at the start of every episode) and
 ``act(env) -> (N, 2)``; :func:`run_episode` plays one episode with it. Commands keep their
@@ -154,7 +155,11 @@ class AssignAndGo:
         return balanced_assignment(distances)
 
     def reset(self, env: Any) -> None:
-        positions, pools = env.agent_positions, env.pool_positions
+        self.spots = self._plan(env, env.agent_positions)
+
+    def _plan(self, env: Any, positions: np.ndarray) -> np.ndarray:
+        """The ``(len(positions), 2)`` spots of the agents at ``positions`` under their assignment."""
+        pools = env.pool_positions
         pool = self.assign(np.linalg.norm(positions[:, None] - pools[None], axis=-1))
         spots = pools[pool].copy()
         for r in np.unique(pool):
@@ -162,7 +167,7 @@ class AssignAndGo:
             offset = positions[members] - pools[r]
             order = np.argsort(np.arctan2(offset[:, 1], offset[:, 0]))  # keep the members' angular order
             spots[members[order]] = self._ring(env, pools[r], len(members))
-        self.spots = spots
+        return spots
 
     def _ring(self, env: Any, centre: np.ndarray, k: int) -> np.ndarray:
         """``k`` spots near ``centre``, ``spacing`` collision radii apart, as far from the obstacles
@@ -203,6 +208,19 @@ class NearestPool(AssignAndGo):
 
     def assign(self, distances: np.ndarray) -> np.ndarray:
         return np.argmin(distances, axis=1)
+
+
+class LocalAssignAndGo(AssignAndGo):
+    """Resource Collection, decentralised: :class:`AssignAndGo`, but at the start each agent plans
+    the balanced assignment of the agents it sees (within ``visual_range``, itself included) and
+    keeps its own spot of that plan; the repulsion acts within ``margin`` collision radii, inside
+    any visual range. Agents that see the same team agree; the others may not."""
+
+    def reset(self, env: Any) -> None:
+        positions = env.agent_positions
+        seen = np.linalg.norm(positions[:, None] - positions[None], axis=-1) <= env.visual_range  # (N, N)
+        self.spots = np.stack([self._plan(env, positions[seen[i]])[np.flatnonzero(seen[i]) == i][0]
+                               for i in range(len(positions))])
 
 
 #: the reference of each task (the normalised score's 1.0)

@@ -13,6 +13,7 @@ from envs.references import (
     AssignAndGo,
     Centroid,
     Chase,
+    LocalAssignAndGo,
     LocalCentroid,
     NearestPool,
     UniformRandom,
@@ -92,6 +93,32 @@ def test_assign_and_go_spots_are_balanced_apart_and_inside_the_pools(rng) -> Non
         assert counts.max() - counts.min() <= 1
         gaps = np.linalg.norm(policy.spots[:, None] - policy.spots[None], axis=-1)[np.triu_indices(n, 1)]
         assert np.all(gaps >= env.collision_radius)
+
+
+def test_local_assign_and_go_plans_from_what_each_agent_sees(rng) -> None:
+    """Agents that see the whole team plan exactly the reference's spots; a group that sees no
+    one else plans exactly what the reference plans for that group alone."""
+    for case in range(10):
+        n = int(rng.integers(2, 9))
+        env = make_parallel_env("resource_collection", n_agents=n, visual_range=10.0)
+        env.reset(seed=int(rng.integers(10_000)))
+        local, central = LocalAssignAndGo(), AssignAndGo()
+        local.reset(env)
+        central.reset(env)
+        np.testing.assert_array_equal(local.spots, central.spots)
+    for case in range(10):  # two groups out of each other's sight plan alone, as if the other did not exist
+        positions = np.concatenate([rng.uniform(-0.3, 0.3, (3, 2)), [2.0, 0.0] + rng.uniform(-0.2, 0.2, (2, 2))])
+        env = make_parallel_env("resource_collection", n_agents=5, visual_range=1.0)
+        env.reset(seed=int(rng.integers(10_000)), options={"agent_positions": positions})
+        local = LocalAssignAndGo()
+        local.reset(env)
+        entities = {"pool_positions": env.pool_positions, "obstacle_positions": env.obstacle_positions}
+        for group in (slice(0, 3), slice(3, 5)):
+            alone = make_parallel_env("resource_collection", n_agents=len(positions[group]), visual_range=1.0)
+            alone.reset(seed=0, options={"agent_positions": positions[group], **entities})
+            central = AssignAndGo()
+            central.reset(alone)
+            np.testing.assert_array_equal(local.spots[group], central.spots)
 
 
 def test_nearest_pool_ignores_the_others_and_pays_for_it_in_balance(rng) -> None:
