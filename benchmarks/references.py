@@ -40,8 +40,8 @@ POLICIES = {"rendezvous": {"centroid (reference)": (Centroid, {}),
 def table(agents: list[int], episodes: int) -> str:
     lines = ["# Scripted references", "",
              f"Team return per episode, mean ± std over {episodes} episodes (seeds 10000 + k), each task at its "
-             f"default settings (visual range 1.0, 200 steps) unless the row says otherwise. Command: `python -m benchmarks.references "
-             f"--episodes {episodes}`.", "",
+             f"default settings (visual range 1.0, 200 steps) unless the row says otherwise. Command: "
+             f"`python -m benchmarks.references --episodes {episodes}`.", "",
              "| task | policy | " + " | ".join(f"N = {n}" for n in agents) + " |",
              "|---|---|" + "---|" * len(agents)]
     for task in TASKS:

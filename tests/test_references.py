@@ -98,7 +98,7 @@ def test_assign_and_go_spots_are_balanced_apart_and_inside_the_pools(rng) -> Non
 def test_local_assign_and_go_plans_from_what_each_agent_sees(rng) -> None:
     """Agents that see the whole team plan exactly the reference's spots; a group that sees no
     one else plans exactly what the reference plans for that group alone."""
-    for case in range(10):
+    for _ in range(10):
         n = int(rng.integers(2, 9))
         env = make_parallel_env("resource_collection", n_agents=n, visual_range=10.0)
         env.reset(seed=int(rng.integers(10_000)))
@@ -106,7 +106,7 @@ def test_local_assign_and_go_plans_from_what_each_agent_sees(rng) -> None:
         local.reset(env)
         central.reset(env)
         np.testing.assert_array_equal(local.spots, central.spots)
-    for case in range(10):  # two groups out of each other's sight plan alone, as if the other did not exist
+    for _ in range(10):  # two groups out of each other's sight plan alone, as if the other did not exist
         positions = np.concatenate([rng.uniform(-0.3, 0.3, (3, 2)), [2.0, 0.0] + rng.uniform(-0.2, 0.2, (2, 2))])
         env = make_parallel_env("resource_collection", n_agents=5, visual_range=1.0)
         env.reset(seed=int(rng.integers(10_000)), options={"agent_positions": positions})
