@@ -262,8 +262,16 @@ def _score(result: dict[str, Any], team_return: Any) -> Any:
     return (np.asarray(team_return, dtype=float) - rnd) / (ref - rnd)
 
 
+def _kept(curve: np.ndarray) -> np.ndarray:
+    """At each grid point, the lowest value the curve takes from there to the end (NaN where the
+    curve is NaN, before a run's first episode): the level it reaches there and keeps."""
+    kept = np.fmin.accumulate(curve[::-1])[::-1]
+    return np.where(np.isnan(curve), np.nan, kept)
+
+
 def _first_reach(grid: np.ndarray, curve: np.ndarray, level: float) -> float | None:
-    hit = np.flatnonzero(curve >= level)
+    """The first grid point from which ``curve`` stays at or above ``level``, or None."""
+    hit = np.flatnonzero(_kept(curve) >= level)
     return float(grid[hit[0]]) if len(hit) else None
 
 
@@ -303,7 +311,7 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float 
             warnings.simplefilter("ignore", RuntimeWarning)
             curves = {m: np.nanmean([_score(r, _curve(r["episodes"], grid)) for r in rs], 0)
                       for m, rs in by_method.items()}
-            common = min(float(np.nanmax(c)) for c in curves.values())
+            common = min(float(np.nanmax(_kept(c))) for c in curves.values())
         fig, ax = plt.subplots(figsize=(7, 4.5))
         table = []
         for method, rs in by_method.items():
@@ -328,8 +336,8 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float 
         plt.close(fig)
         seeds = ", ".join(f"{m} {sorted(r['seed'] for r in rs)}" for m, rs in by_method.items())
         lines.append(f"\n## {task}, N = {n}\n\nSeeds: {seeds}. Scores: deterministic policy after training, mean ± "
-                     f"std over seeds. Steps and seconds: first point where the seed-mean training curve reaches "
-                     f"{target} or the best level every method reaches ({common:.2f}).\n")
+                     f"std over seeds. Steps and seconds: first point from which the seed-mean training curve stays "
+                     f"at or above {target}, or above the best level every method reaches and keeps ({common:.2f}).\n")
         lines.append(f"| method | final score | final team return | env steps to {target} | seconds to {target} | "
                      f"env steps to {common:.2f} | seconds to {common:.2f} | mirrored start | transfer | train s |")
         lines.append("|---|---|---|---|---|---|---|---|---|---|")

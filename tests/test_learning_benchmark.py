@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from benchmarks import learning
@@ -99,3 +100,21 @@ def test_grid_command_runs_a_part_and_reports_every_finished_cell(tmp_path, caps
     (tmp_path / "learning.md").unlink()
     learning.main([*args, "--report-only"])
     assert "0 cells done, 0 to run" in capsys.readouterr().out and "| hepn |" in (tmp_path / "learning.md").read_text()
+
+
+def test_levels_count_only_what_a_curve_reaches_and_keeps():
+    """A curve that peaks at its start and falls does not "reach" its peak; the first point from
+    which a curve stays at or above a level is found on random curves, NaN starts included."""
+
+    rng = np.random.default_rng(0)
+    grid = np.arange(50.0)
+    falling = np.linspace(1.0, 0.2, 50)
+    assert learning._first_reach(grid, falling, 0.5) is None
+    assert np.nanmax(learning._kept(falling)) == pytest.approx(0.2)
+    for _ in range(200):
+        curve = rng.normal(size=50).cumsum()
+        curve[: rng.integers(0, 10)] = np.nan
+        level = rng.uniform(np.nanmin(curve), np.nanmax(curve))
+        step = learning._first_reach(grid, curve, level)
+        stays = [t for t in range(50) if not np.isnan(curve[t]) and np.all(curve[t:] >= level)]
+        assert step == (float(stays[0]) if stays else None)
