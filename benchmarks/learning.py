@@ -113,8 +113,14 @@ def shrink(config) -> None:
         config.policy_kwargs["net_arch"] = [16]
 
 
-def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
-    """Train and evaluate one grid cell (runs in a worker process or a Ray task)."""
+def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]:
+    """Train and evaluate one grid cell (runs in a worker process or a Ray task).
+
+    :param cell: the cell's settings
+    :param version: the code version the run's processes loaded (:func:`code_version` when the
+        grid started); None: read it now, before this process imports the trainer
+    """
+    version = version or code_version()
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -147,7 +153,7 @@ def run_cell(cell: dict[str, Any]) -> dict[str, Any]:
     model.learn(config.n_timesteps, callback=Episodes())
     train_seconds = time.perf_counter() - start
     n_eval = cell["eval_episodes"]
-    result = {**cell, "episodes": episodes, "train_seconds": train_seconds, "code_version": code_version(),
+    result = {**cell, "episodes": episodes, "train_seconds": train_seconds, "code_version": version,
               "config": config.to_yaml_dict(),
               "in_dist": evaluate(model, task, config.env_kwargs, episodes=n_eval, seed=10_000 + seed)}
     if cell["half_plane"]:
@@ -179,10 +185,11 @@ def run_grid(cells: list[dict[str, Any]], out: Path, backend: str, workers: int,
     print(f"{len(cells) - len(todo)} cells done, {len(todo)} to run on {backend}", flush=True)
     if not todo:
         return
+    version = code_version()  # read once, when the workers load the code: later commits did not run
     if backend == "ray":
-        _run_ray(todo, cell_dir, retries)
+        _run_ray(todo, cell_dir, retries, version)
     else:
-        _run_local(todo, cell_dir, workers, retries)
+        _run_local(todo, cell_dir, workers, retries, version)
 
 
 def _finished(cell_dir: Path, cell: dict[str, Any]) -> bool:
@@ -201,13 +208,13 @@ def _store(cell_dir: Path, result: dict[str, Any]) -> None:
           f"({result['train_seconds']:.0f} s)", flush=True)
 
 
-def _run_local(todo: list[dict], cell_dir: Path, workers: int, retries: int) -> None:
+def _run_local(todo: list[dict], cell_dir: Path, workers: int, retries: int, version: str) -> None:
     attempts = {cell_name(c): 0 for c in todo}
     pending = list(todo)
     while pending:
         lost = []
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            futures = {pool.submit(run_cell, c): c for c in pending}
+            futures = {pool.submit(run_cell, c, version): c for c in pending}
             for future in as_completed(futures):
                 cell = futures[future]
                 try:
@@ -222,14 +229,14 @@ def _run_local(todo: list[dict], cell_dir: Path, workers: int, retries: int) -> 
         pending = lost
 
 
-def _run_ray(todo: list[dict], cell_dir: Path, retries: int) -> None:
+def _run_ray(todo: list[dict], cell_dir: Path, retries: int, version: str) -> None:
     import ray
 
     if not ray.is_initialized():
         address = os.environ.get("RAY_ADDRESS")
         ray.init(address=address) if address else ray.init(num_cpus=os.cpu_count(), include_dashboard=False)
     remote = ray.remote(num_cpus=1, max_retries=retries)(run_cell)
-    futures = {remote.remote(c): c for c in todo}
+    futures = {remote.remote(c, version): c for c in todo}
     waiting = list(futures)
     while waiting:
         ready, waiting = ray.wait(waiting, num_returns=1)

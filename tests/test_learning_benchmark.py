@@ -118,3 +118,13 @@ def test_levels_count_only_what_a_curve_reaches_and_keeps():
         step = learning._first_reach(grid, curve, level)
         stays = [t for t in range(50) if not np.isnan(curve[t]) and np.all(curve[t:] >= level)]
         assert step == (float(stays[0]) if stays else None)
+
+
+def test_cells_record_the_code_version_of_the_grid_start(tmp_path, monkeypatch):
+    """The version is read once, when the grid starts (the code its workers load), not when a
+    cell ends: a commit made while the grid runs did not run."""
+    calls = iter(f"version{k}" for k in range(100))
+    monkeypatch.setattr(learning, "code_version", lambda: next(calls))
+    learning.run_grid(_cells(["mlp"], seeds=(0, 1)), tmp_path, backend="local", workers=1, retries=0)
+    versions = {json.loads(p.read_text())["code_version"] for p in (tmp_path / "cells").glob("*.json")}
+    assert versions == {"version0"}
