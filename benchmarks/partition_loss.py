@@ -6,7 +6,9 @@ For one task and team size: train HEPN from the shipped config, and at the start
 
 - the partition loss ``L_cut + beta L_orth`` of the actor, and each term;
 - the norms of the actor's gradients of the PPO policy loss (``-A log pi`` with normalised
-  advantages) and of the partition loss, side by side;
+  advantages) and of the partition loss, side by side, over the whole actor and per module
+  (``embed``, ``egn_low``, ``ecm``, ...: where the partition loss's gradient dominates, Adam
+  scales the step to the learning rate whatever the loss's weight);
 - the entropy of the soft assignment ``P`` (per present node, in units of ``log K``) and the
   number of clusters the hard assignment ``argmax P`` uses per graph;
 
@@ -46,16 +48,22 @@ def training_terms(model, tag: str) -> dict:
     actions = torch.as_tensor(buffer.actions.reshape(-1, buffer.actions.shape[-1])).float()
     advantages = torch.as_tensor(buffer.advantages.reshape(-1)).float()
     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    params = [p for p in policy.actor.parameters() if p.requires_grad]
+    named = [(name, p) for name, p in policy.actor.network.named_parameters() if p.requires_grad]
+    params = [p for _, p in named]
     log_prob = policy._distribution(policy._mean_actions(policy._features(obs))).log_prob(actions)
     partition = policy.actor.last_auxiliary_loss
     policy_loss = -(advantages * log_prob).mean()
+    grads = {"policy": torch.autograd.grad(policy_loss, params, retain_graph=True, allow_unused=True),
+             "partition": torch.autograd.grad(partition, params, allow_unused=True)}
 
-    def grad_norm(loss, retain):
-        grads = torch.autograd.grad(loss, params, retain_graph=retain, allow_unused=True)
-        return float(torch.sqrt(sum((g**2).sum() for g in grads if g is not None)))
+    def norm(which, module=None):
+        squares = [float((g**2).sum()) for (name, _), g in zip(named, grads[which])
+                   if g is not None and (module is None or name.split(".")[0] == module)]
+        return math.sqrt(sum(squares))
 
-    policy_norm, partition_norm = grad_norm(policy_loss, True), grad_norm(partition, False)
+    modules = dict.fromkeys(name.split(".")[0] for name, _ in named)
+    per_module = {m: {"policy": norm("policy", m), "partition": norm("partition", m)} for m in modules}
+    policy_norm, partition_norm = norm("policy"), norm("partition")
     with torch.no_grad():
         graph = _graph(policy, obs)
         network = policy.actor.network
@@ -66,7 +74,7 @@ def training_terms(model, tag: str) -> dict:
         used = [len(torch.unique(h[m])) for h, m in zip(hard, graph.mask)]
     return {"at": tag, "agent_steps": model.num_timesteps, "partition_loss": float(partition.detach()),
             "L_cut": float(cut.mean()), "L_orth": float(orth.mean()), "policy_grad_norm": policy_norm,
-            "partition_grad_norm": partition_norm, "assignment_entropy": float(entropy[graph.mask].mean()),
+            "partition_grad_norm": partition_norm, "grad_norms_per_module": per_module, "assignment_entropy": float(entropy[graph.mask].mean()),
             "clusters_used": float(np.mean(used))}
 
 

@@ -49,3 +49,15 @@ def test_training_terms_are_consistent(capsys):
     assert 0.0 <= terms["assignment_entropy"] <= 1.0 + 1e-6
     assert 1.0 <= terms["clusters_used"] <= 3.0
     json.dumps(terms)
+
+
+def test_the_partition_gradient_reaches_only_the_modules_before_the_assignment():
+    """P comes from the low-level EGN and the cluster module: the high level and the action
+    module get no gradient from the partition loss, and the per-module norms add up."""
+    terms = probe.training_terms(_model(), "now")
+    modules = terms["grad_norms_per_module"]
+    assert modules["egn_high"]["partition"] == 0.0 and modules["action_module"]["partition"] == 0.0
+    assert modules["ecm"]["partition"] > 0 and modules["egn_low"]["partition"] > 0
+    for which in ("policy", "partition"):
+        total = sum(m[which] ** 2 for m in modules.values()) ** 0.5
+        assert total == pytest.approx(terms[f"{which}_grad_norm"], rel=1e-5)
