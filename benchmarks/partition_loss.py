@@ -74,7 +74,8 @@ def training_terms(model, tag: str) -> dict:
         used = [len(torch.unique(h[m])) for h, m in zip(hard, graph.mask)]
     return {"at": tag, "agent_steps": model.num_timesteps, "partition_loss": float(partition.detach()),
             "L_cut": float(cut.mean()), "L_orth": float(orth.mean()), "policy_grad_norm": policy_norm,
-            "partition_grad_norm": partition_norm, "grad_norms_per_module": per_module, "assignment_entropy": float(entropy[graph.mask].mean()),
+            "partition_grad_norm": partition_norm, "grad_norms_per_module": per_module,
+            "assignment_entropy": float(entropy[graph.mask].mean()),
             "clusters_used": float(np.mean(used))}
 
 
