@@ -50,10 +50,11 @@ METHODS = tuple(ALGOS)
 def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]]:
     """The cells of a grid spec (``benchmarks/grid.yml``: ``defaults`` and one entry per task).
 
-    :param spec: the spec, as ``yaml.safe_load`` reads it; a task's entry may override any default
+    :param spec: the spec, as ``yaml.safe_load`` reads it; a task's entry may override any default,
+        and its ``steps`` is one budget or one per team size (``{4: 500000, 8: 1000000}``)
     :param smoke: tiny networks and rollouts in every cell
     :return: one cell per (task, N, method, seed), in that order
-    :raises ValueError: an unknown task, method or key, or a missing budget
+    :raises ValueError: an unknown task, method or key, or a missing budget (for some N)
     """
     known = {"n_agents", "methods", "seeds", "half_plane", "transfer_factor", "eval_episodes", "steps", "visual_range"}
     defaults = spec.get("defaults", {})
@@ -66,11 +67,15 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
         bad = sorted(set(settings["methods"]) - set(METHODS))
         if bad:
             raise ValueError(f"grid spec, task {task!r}: unknown methods {bad}; expected some of {list(METHODS)}")
-        seeds = settings["seeds"]
+        seeds, budget = settings["seeds"], settings["steps"]
+        missing = sorted(set(settings["n_agents"]) - set(budget)) if isinstance(budget, dict) else []
+        if missing:
+            raise ValueError(f"grid spec, task {task!r}: 'steps' per team size has no budget for N = {missing}")
         for n in settings["n_agents"]:
+            steps = budget[n] if isinstance(budget, dict) else budget
             for method in settings["methods"]:
                 for seed in seeds.get(method, seeds.get("other", [])) if isinstance(seeds, dict) else seeds:
-                    cells.append(dict(task=task, method=method, seed=int(seed), steps=int(settings["steps"]),
+                    cells.append(dict(task=task, method=method, seed=int(seed), steps=int(steps),
                                       n_agents=int(n), visual_range=float(settings.get("visual_range", 1.0)),
                                       half_plane=bool(settings.get("half_plane", False)),
                                       transfer_agents=int(settings.get("transfer_factor", 2)) * int(n),
