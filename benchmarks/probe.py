@@ -2,7 +2,8 @@
 
 Each probe trains one method on one task from its shipped config with ``--hyperparams`` /
 ``--env-kwargs`` overrides and evaluates the deterministic policy every ``--every`` agent-steps
-(normalised score, team return and the task's metrics). Every evaluation is appended at once to
+(normalised score, team return and the task's metrics) within one training run, whose schedules
+are those of a plain run of ``--steps``. Every evaluation is appended at once to
 ``--out`` (JSON lines: one finished piece per line), so an interrupted probe loses nothing; a
 probe whose final line is there is skipped when the same command runs again.
 
@@ -21,8 +22,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: dict, name: str, out: Path,
-          episodes: int) -> None:
+          episodes: int):
+    """Train one variant for ``steps`` agent-steps, appending an evaluation row to ``out`` every
+    ``every`` agent-steps and at the end; returns the trained model."""
     import torch
+    from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_hepn.config import default_config, load_config
     from sb3_hepn.evaluate import evaluate
@@ -31,10 +35,11 @@ def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: di
     torch.set_num_threads(1)
     config = load_config(default_config(task), task, algo, overrides)
     model = build_model(config, seed=seed)
-    start = time.perf_counter()
-    while model.num_timesteps < steps:
-        model.learn(min(every, steps - model.num_timesteps), reset_num_timesteps=False)
-        seconds = time.perf_counter() - start
+    clock = {"start": time.perf_counter(), "evaluating": 0.0}
+
+    def record() -> None:
+        began = time.perf_counter()
+        seconds = began - clock["start"] - clock["evaluating"]  # evaluation time is not training time
         summary = evaluate(model, task, config.env_kwargs, episodes=episodes, seed=50_000 + 100 * seed)
         row = {"name": name, "task": task, "algo": algo, "seed": seed, "agent_steps": model.num_timesteps,
                "train_seconds": round(seconds, 1), "final": model.num_timesteps >= steps, "overrides": overrides,
@@ -42,7 +47,25 @@ def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: di
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
         print(json.dumps(row), flush=True)
-        start += time.perf_counter() - start - seconds  # evaluation time is not training time
+        clock["evaluating"] += time.perf_counter() - began
+
+    class Checkpoints(BaseCallback):
+        """Evaluate every ``every`` agent-steps inside one ``learn`` call, so that the schedules
+        (``lin_<x>`` decays over the whole budget) are those of a plain run of ``steps``."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.next = every
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next and self.num_timesteps < steps:
+                self.next += every
+                record()
+            return True
+
+    model.learn(steps, callback=Checkpoints())
+    record()
+    return model
 
 
 def main(argv: list[str] | None = None) -> None:
