@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     config = load_config(default_config(args.task), args.task, "hepn", {"env_kwargs": {"n_agents": args.agents}})
     model = build_model(config, seed=args.seed)
     head = {"task": args.task, "N": args.agents, "seed": args.seed}
-    model.learn(config.n_envs * args.agents * config.algo_kwargs.get("n_steps", 200))  # one rollout
+    model.learn(model.n_steps * model.n_envs)  # one rollout (SB3's n_envs: rows, copies x agents)
     print(json.dumps({**head, **training_terms(model, "start")}), flush=True)
     for row in best_partition(model, args.sigmas, args.graphs):
         print(json.dumps({**head, **row}), flush=True)
