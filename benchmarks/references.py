@@ -19,6 +19,7 @@ from envs.references import (
     LocalAssignAndGo,
     LocalCentroid,
     NearestPool,
+    ReactiveAssignAndGo,
     UniformRandom,
     run_episode,
 )
@@ -34,7 +35,8 @@ POLICIES = {"rendezvous": {"centroid (reference)": (Centroid, {}),
                 "assign and go (reference)": (REFERENCES["resource_collection"], {}),
                 "nearest pool (no agreement)": (NearestPool, {}),
                 "local assign and go (decentralised)": (LocalAssignAndGo, {}),
-                "local assign and go (decentralised), visual range 2.0": (LocalAssignAndGo, {"visual_range": 2.0})}}
+                "local assign and go (decentralised), visual range 2.0": (LocalAssignAndGo, {"visual_range": 2.0}),
+                "reactive assign and go (decentralised, replanned every step)": (ReactiveAssignAndGo, {})}}
 
 
 def table(agents: list[int], episodes: int) -> str:

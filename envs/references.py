@@ -13,7 +13,8 @@ scores 1.0 in ``(R - R_random) / (R_reference - R_random)``:
   total distance, pool loads differing by at most one, solved exactly), each agent heading for
   its own spot near its pool's centre, with repulsion from obstacles and other agents;
   :class:`NearestPool` is the same without the agreement (each agent takes its nearest pool),
-  :class:`LocalAssignAndGo` its decentralised variant (the assignment of the agents each one sees).
+  :class:`LocalAssignAndGo` its decentralised variant (the assignment of the agents each one sees),
+  :class:`ReactiveAssignAndGo` a decentralised variant that replans at every step.
 
 A reference is an object with ``reset(env)`` (at the start of every episode) and
 ``act(env) -> (N, 2)``; :func:`run_episode` plays one episode with it. Commands keep their
@@ -169,9 +170,10 @@ class AssignAndGo:
             spots[members[order]] = self._ring(env, pools[r], len(members))
         return spots
 
-    def _ring(self, env: Any, centre: np.ndarray, k: int) -> np.ndarray:
+    def _ring(self, env: Any, centre: np.ndarray, k: int, obstacles: np.ndarray | None = None) -> np.ndarray:
         """``k`` spots near ``centre``, ``spacing`` collision radii apart, as far from the obstacles
-        as a few rings and rotations inside the pool allow (then as close to the centre as possible)."""
+        (default: all of the env's) as a few rings and rotations inside the pool allow (then as close
+        to the centre as possible)."""
         cr = env.collision_radius
         smallest = 0.0 if k == 1 else self.spacing * cr / (2 * np.sin(np.pi / k))
         radii = np.unique(np.clip([smallest, 0.5 * env.pool_radius, 0.9 * env.pool_radius], smallest, None))
@@ -179,7 +181,7 @@ class AssignAndGo:
         angles = turns[:, None] + 2 * np.pi * np.arange(k) / k  # (T, k)
         rings = centre + radii[:, None, None, None] * np.stack([np.cos(angles), np.sin(angles)], -1)  # (R, T, k, 2)
         rings = rings.reshape(-1, k, 2)
-        obstacles = env.obstacle_positions
+        obstacles = env.obstacle_positions if obstacles is None else obstacles
         clearance = np.full(len(rings), np.inf) if len(obstacles) == 0 else np.linalg.norm(
             rings[:, :, None] - obstacles[None, None], axis=-1).min(axis=(1, 2))
         safe = np.minimum(clearance, self.margin * cr)  # beyond the margin, more clearance does not matter
@@ -221,6 +223,45 @@ class LocalAssignAndGo(AssignAndGo):
         seen = np.linalg.norm(positions[:, None] - positions[None], axis=-1) <= env.visual_range  # (N, N)
         self.spots = np.stack([self._plan(env, positions[seen[i]])[np.flatnonzero(seen[i]) == i][0]
                                for i in range(len(positions))])
+
+
+class ReactiveAssignAndGo(AssignAndGo):
+    """Resource Collection, decentralised, replanned at every step from what each agent sees.
+
+    Every pool has ``ceil(N / pools)`` places (the team size ``N`` is known to every agent), laid
+    out as :meth:`AssignAndGo._ring` lays them out around the obstacles the agent sees. At every
+    step each agent matches the agents it sees (itself included) to places at minimum total
+    distance (:func:`hungarian`) and heads for its own place, with :class:`AssignAndGo`'s
+    repulsion. Agents that see the same agents and obstacles agree; as they gather at the pools
+    they come to see one another, so their plans converge and no pool is left with more than its
+    places. A pool's ring depends only on the obstacles within its largest radius plus ``margin``
+    collision radii of the pool, so all the agents close enough to see those obstacles lay it out
+    alike.
+    """
+
+    def reset(self, env: Any) -> None:
+        self.spots = None
+
+    def act(self, env: Any) -> np.ndarray:
+        self.spots = self._replan(env)
+        return super().act(env)
+
+    def _replan(self, env: Any) -> np.ndarray:
+        """The ``(N, 2)`` place each agent takes in the plan of what it sees now."""
+        positions, pools, obstacles = env.agent_positions, env.pool_positions, env.obstacle_positions
+        places_per_pool = -(-len(positions) // len(pools))
+        sees = np.linalg.norm(positions[:, None] - positions[None], axis=-1) <= env.visual_range  # (N, N)
+        sees_obstacle = np.linalg.norm(positions[:, None] - obstacles[None], axis=-1) <= env.visual_range  # (N, O)
+        spots = np.empty_like(positions)
+        for i in range(len(positions)):  # each agent's own plan (a scripted reference, not a policy)
+            places = np.concatenate([self._ring(env, pool, places_per_pool, obstacles[sees_obstacle[i]])
+                                     for pool in pools])  # (pools * places_per_pool, 2)
+            members = np.flatnonzero(sees[i])
+            cost = np.zeros((len(places), len(places)))  # rows past the members: free places, cost 0
+            cost[: len(members)] = np.linalg.norm(positions[members][:, None] - places[None], axis=-1)
+            rows, cols = hungarian(cost)
+            spots[i] = places[cols[rows == np.searchsorted(members, i)][0]]
+        return spots
 
 
 #: the reference of each task (the normalised score's 1.0)

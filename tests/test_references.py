@@ -16,6 +16,7 @@ from envs.references import (
     LocalAssignAndGo,
     LocalCentroid,
     NearestPool,
+    ReactiveAssignAndGo,
     UniformRandom,
     balanced_assignment,
     hungarian,
@@ -119,6 +120,78 @@ def test_local_assign_and_go_plans_from_what_each_agent_sees(rng) -> None:
             central = AssignAndGo()
             central.reset(alone)
             np.testing.assert_array_equal(local.spots[group], central.spots)
+
+
+def _resource_state(rng, n: int, **kwargs):
+    """A Resource Collection env (visual range 1.0 unless given) with its agents at random positions."""
+    env = make_parallel_env("resource_collection", n_agents=n, **{"visual_range": 1.0, **kwargs})
+    env.reset(seed=int(rng.integers(10_000)))
+    env.reset(seed=0, options={"agent_positions": rng.uniform(-1.5, 1.5, (n, 2)), "pool_positions": env.pool_positions,
+                               "obstacle_positions": env.obstacle_positions})
+    return env
+
+
+def _unseen(rng, centre: np.ndarray, radius: float) -> np.ndarray:
+    """A random point farther than ``radius`` from ``centre``."""
+    angle = rng.uniform(-np.pi, np.pi)
+    return centre + rng.uniform(1.05, 2.0) * radius * np.array([np.cos(angle), np.sin(angle)])
+
+
+def test_reactive_assign_and_go_acts_on_what_each_agent_sees(rng) -> None:
+    """An agent's command is unchanged when agents and obstacles it does not see move elsewhere out
+    of its sight, on random states (and changes when one it sees moves, so the check can fail)."""
+    changed = 0
+    for _ in range(60):
+        n = int(rng.integers(3, 9))
+        env = _resource_state(rng, n, n_obstacles=3)
+        me = int(rng.integers(n))
+        before = ReactiveAssignAndGo().act(env)[me]
+        positions, obstacles = env.agent_positions.copy(), env.obstacle_positions.copy()
+        away = np.linalg.norm(positions - positions[me], axis=1) > env.visual_range
+        for j in np.flatnonzero(away):
+            positions[j] = _unseen(rng, positions[me], env.visual_range)
+        for o in np.flatnonzero(np.linalg.norm(obstacles - positions[me], axis=1) > env.visual_range):
+            obstacles[o] = _unseen(rng, positions[me], env.visual_range)
+        env.reset(seed=0, options={"agent_positions": positions, "pool_positions": env.pool_positions,
+                                   "obstacle_positions": obstacles})
+        np.testing.assert_array_equal(ReactiveAssignAndGo().act(env)[me], before)
+        seen = np.flatnonzero(~away & (np.arange(n) != me))
+        if len(seen):  # one it sees moves to a pool: its plan (so its command) may change
+            positions[seen[0]] = env.pool_positions[0]
+            env.reset(seed=0, options={"agent_positions": positions, "pool_positions": env.pool_positions,
+                                       "obstacle_positions": obstacles})
+            changed += not np.array_equal(ReactiveAssignAndGo().act(env)[me], before)
+    assert changed > 10
+
+
+def test_reactive_assign_and_go_fills_each_pool_to_its_places(rng) -> None:
+    """With the whole team in sight, every agent's plan is the same matching: distinct places, at most
+    ``ceil(N / pools)`` per pool, of minimum total distance among the places' assignments."""
+    for _ in range(30):
+        n, pools = int(rng.integers(2, 8)), int(rng.integers(1, 4))
+        env = _resource_state(rng, n, n_pools=pools, visual_range=10.0)
+        spots = ReactiveAssignAndGo()._replan(env)
+        assert len(np.unique(spots.round(12), axis=0)) == n
+        pool = np.linalg.norm(spots[:, None] - env.pool_positions[None], axis=-1).argmin(1)
+        assert np.bincount(pool, minlength=pools).max() <= -(-n // pools)
+        cost = np.linalg.norm(env.agent_positions - spots, axis=1).sum()
+        for _ in range(20):  # no swap of two agents' places is cheaper
+            i, j = rng.choice(n, 2, replace=False)
+            swapped = spots.copy()
+            swapped[[i, j]] = swapped[[j, i]]
+            assert np.linalg.norm(env.agent_positions - swapped, axis=1).sum() >= cost - 1e-9
+
+
+def test_reactive_assign_and_go_agrees_without_seeing_everyone_at_the_start() -> None:
+    """At the default visual range 1.0 the plans made at the start disagree (``LocalAssignAndGo``
+    is far below the reference), but replanning as the agents gather recovers the reference's return."""
+    seeds = range(700, 710)
+    for n in (4, 8):
+        env = make_parallel_env("resource_collection", n_agents=n)
+        reference, random = yardstick("resource_collection", dict(n_agents=n), list(seeds))
+        scores = {cls: normalised_score(np.mean([run_episode(env, cls(), s) for s in seeds]), reference, random)
+                  for cls in (LocalAssignAndGo, ReactiveAssignAndGo)}
+        assert scores[LocalAssignAndGo] < 0.8 and scores[ReactiveAssignAndGo] > 0.95
 
 
 def test_nearest_pool_ignores_the_others_and_pays_for_it_in_balance(rng) -> None:
