@@ -1,6 +1,7 @@
 # The learning grid of results/grid, read with yaml.safe_load: `make bench` runs the cells that are
 # missing (or whose settings changed) and rebuilds results/grid/learning.md and its figures from
-# every finished cell. Each task's budget and visual range are its shipped config's; 5 seeds for
+# every finished cell. Each task's budget and visual range are its shipped config's (Pursuit: 500k,
+# its default when its cells ran; the shipped default is now 700k); 5 seeds for
 # HEPN and the MLP, 3 for the other methods. A task's `steps` may also be one budget per team size,
 # e.g. `steps: {4: 500000, 8: 1000000}` (changing a budget reruns only the cells of that N).
 defaults:

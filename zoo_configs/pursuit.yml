@@ -7,7 +7,7 @@
 # n_timesteps counts agent-steps (SB3 rows: env copies x agents x steps).
 pursuit_v0:
   defaults:
-    n_timesteps: !!float 5e5
+    n_timesteps: !!float 7e5
     n_envs: 4                     # env copies; SB3 sees n_envs * n_agents rows
     env_kwargs:
       n_agents: 4
