@@ -81,11 +81,25 @@ def test_one_row_per_iteration_and_a_finished_seed_is_skipped(tmp_path, capsys) 
     assert len(out.read_text().splitlines()) == 2 and "skip" in capsys.readouterr().out
 
 
+def test_finetuning_keeps_the_actor_while_the_critic_warms_up_then_trains_it(tmp_path) -> None:
+    out = tmp_path / "imitation.jsonl"
+    model = imitation.imitate("resource_collection", "mlp", 0, {"env_kwargs": ENV, "n_envs": 1, "n_steps": 25},
+                              1, 1, 1, 0.3, 1e-3, 32, 1, out, "ft", imitation.FineTune(steps=300, warmup=0.5))
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["iteration"] for r in rows] == [0, "ppo", "ppo", "ppo", "ppo"] and rows[-1]["final"]
+    assert not rows[0]["final"] and rows[-1]["ppo_agent_steps"] == 300 and rows[-1]["finetune_warmup"] == 0.5
+    # the actor is frozen for the first half (its score equals the imitated one), then it moves
+    assert rows[1]["team_return_mean"] == rows[0]["team_return_mean"]
+    assert model.policy.log_std.item() != -1.0 and model.ent_coef == 0.0
+
+
 def test_bad_options_are_refused(rng, tmp_path) -> None:
     good = {"--iterations": "1", "--episodes": "1", "--epochs": "1", "--eval-episodes": "1", "--batch-size": "8",
             "--beta": "0.5", "--lr": "0.001"}
     bad = {"--iterations": ["0", "-3"], "--episodes": ["0"], "--epochs": ["0", "-1"], "--eval-episodes": ["0"],
-           "--batch-size": ["0", "-8"], "--beta": ["-0.1", "1.5", "nan"], "--lr": ["0", "-1e-3", "nan"]}
+           "--batch-size": ["0", "-8"], "--beta": ["-0.1", "1.5", "nan"], "--lr": ["0", "-1e-3", "nan"],
+           "--finetune-steps": ["-1"], "--finetune-lr": ["0", "nan"], "--finetune-warmup": ["1.0", "-0.5", "nan"],
+           "--finetune-log-std": ["3", "-30", "nan"], "--finetune-ent-coef": ["-0.1", "2", "nan"]}
     for _ in range(30):
         option = str(rng.choice(list(bad)))
         args = {**good, option: str(rng.choice(bad[option]))}
