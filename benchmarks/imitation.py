@@ -211,6 +211,7 @@ def main(argv: list[str] | None = None) -> None:
                         "actor frozen (the critic learns)")
     parser.add_argument("--finetune-log-std", type=float, default=-1.0, help="log_std at the start of PPO")
     parser.add_argument("--finetune-ent-coef", type=float, default=0.0, help="entropy bonus in PPO")
+    parser.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY:VALUE", help="config overrides")
     parser.add_argument("--env-kwargs", nargs="*", default=[], metavar="KEY:VALUE", help="env overrides")
     parser.add_argument("--name", default="dagger", help="the variant's name in the output")
     parser.add_argument("--out", default=str(ROOT / "results" / "probes" / "imitation.jsonl"), help="JSON lines")
@@ -228,8 +229,10 @@ def main(argv: list[str] | None = None) -> None:
                         args.finetune_ent_coef)
     from sb3_hepn.config import parse_overrides
 
+    overrides = parse_overrides(args.hyperparams, "--hyperparams")
     env_kwargs = parse_overrides(args.env_kwargs, "--env-kwargs")
-    overrides = {"env_kwargs": env_kwargs} if env_kwargs else {}
+    if env_kwargs:
+        overrides["env_kwargs"] = env_kwargs
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     done = set()
