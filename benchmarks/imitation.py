@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.probe import cli_overrides, finished_rows
 from envs.references import LocalCentroid, ReactiveAssignAndGo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -227,20 +228,9 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--finetune-log-std must be in [-20, 2] and --finetune-ent-coef in [0, 1]")
     finetune = FineTune(args.finetune_steps, args.finetune_lr, args.finetune_warmup, args.finetune_log_std,
                         args.finetune_ent_coef)
-    from sb3_hepn.config import parse_overrides
-
-    overrides = parse_overrides(args.hyperparams, "--hyperparams")
-    env_kwargs = parse_overrides(args.env_kwargs, "--env-kwargs")
-    if env_kwargs:
-        overrides["env_kwargs"] = env_kwargs
+    overrides = cli_overrides(args.hyperparams, args.env_kwargs)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    done = set()
-    if out.exists():
-        for line in out.read_text().splitlines():
-            row = json.loads(line)
-            if row.get("final"):
-                done.add((row["name"], row["task"], row["algo"], row["seed"]))
+    done = {(r["name"], r["task"], r["algo"], r["seed"]) for r in finished_rows(out)}
     for seed in args.seeds:
         if (args.name, args.task, args.algo, seed) in done:
             print(f"skip {args.name} {args.task} {args.algo} seed {seed}: done")

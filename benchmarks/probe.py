@@ -17,6 +17,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,9 +69,27 @@ def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: di
     return model
 
 
-def main(argv: list[str] | None = None) -> None:
+def cli_overrides(hyperparams: list[str], env_kwargs: list[str]) -> dict[str, Any]:
+    """The config overrides of ``--hyperparams`` and ``--env-kwargs`` (``KEY:VALUE`` pairs)."""
     from sb3_hepn.config import parse_overrides
 
+    overrides = parse_overrides(hyperparams, "--hyperparams")
+    env = parse_overrides(env_kwargs, "--env-kwargs")
+    if env:
+        overrides["env_kwargs"] = env
+    return overrides
+
+
+def finished_rows(out: Path) -> list[dict[str, Any]]:
+    """The rows of ``out`` (JSON lines) that end a run (``final``); none if it does not exist yet.
+    Creates ``out``'s folder."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not out.exists():
+        return []
+    return [row for row in map(json.loads, out.read_text().splitlines()) if row.get("final")]
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", required=True, help="the task")
     parser.add_argument("--algo", default="hepn", help="the method")
@@ -83,18 +102,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--name", required=True, help="the variant's name in the output")
     parser.add_argument("--out", default=str(ROOT / "results" / "probes" / "probes.jsonl"), help="JSON lines output")
     args = parser.parse_args(argv)
-    overrides = parse_overrides(args.hyperparams, "--hyperparams")
-    env = parse_overrides(args.env_kwargs, "--env-kwargs")
-    if env:
-        overrides["env_kwargs"] = env
+    overrides = cli_overrides(args.hyperparams, args.env_kwargs)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    done = set()
-    if out.exists():
-        for line in out.read_text().splitlines():
-            row = json.loads(line)
-            if row.get("final"):
-                done.add((row["name"], row["task"], row["algo"], row["seed"], row["agent_steps"]))
+    done = {(r["name"], r["task"], r["algo"], r["seed"], r["agent_steps"]) for r in finished_rows(out)}
     for seed in args.seeds:
         if any(key[:4] == (args.name, args.task, args.algo, seed) and key[4] >= args.steps for key in done):
             print(f"skip {args.name} {args.task} seed {seed}: done")
