@@ -1,8 +1,9 @@
 """Learning benchmark: tasks x methods x seeds in the same harness, on one machine or on Ray.
 
 Each grid cell trains one method on one task with one seed (the method's section of
-``zoo_configs/<task>.yml``, with the budget, team size and visual range given here), then
-evaluates it deterministically:
+``zoo_configs/<task>.yml`` under the ``reward_only`` preset, so that every method learns from the
+team reward alone, with the budget, team size and visual range given here), then evaluates it
+deterministically:
 
 - ``in_dist``: on the start distribution it was trained on;
 - ``mirrored``: with ``--half-plane``, training starts every team in the half-plane at angle 0
@@ -45,6 +46,8 @@ from sb3_hepn.algos import ALGOS
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = tuple(ALGOS)
+#: every cell learns from the team reward alone: a shipped config's expert guidance is turned off
+GRID_PRESET = "reward_only"
 
 
 def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]]:
@@ -135,7 +138,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
 
     torch.set_num_threads(cell.get("threads", 1))
     task, method, seed = cell["task"], cell["method"], cell["seed"]
-    config = load_config(default_config(task), task, method)
+    config = load_config(default_config(task), task, method, preset=GRID_PRESET)
     config.n_timesteps = cell["steps"]
     config.env_kwargs.update(n_agents=cell["n_agents"], visual_range=cell["visual_range"])
     if cell["half_plane"]:
@@ -166,7 +169,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
         result["mirrored"] = evaluate(model, task, mirrored, episodes=n_eval, seed=20_000 + seed)
     if ALGOS[method].is_graph and cell["transfer_agents"]:
         bigger = dict(config.env_kwargs, n_agents=cell["transfer_agents"])
-        other = load_config(default_config(task), task, method)
+        other = load_config(default_config(task), task, method, preset=GRID_PRESET)
         other.env_kwargs = bigger
         if cell.get("smoke"):
             shrink(other)

@@ -44,6 +44,7 @@ def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: di
         summary = evaluate(model, task, config.env_kwargs, episodes=episodes, seed=50_000 + 100 * seed)
         row = {"name": name, "task": task, "algo": algo, "seed": seed, "agent_steps": model.num_timesteps,
                "train_seconds": round(seconds, 1), "final": model.num_timesteps >= steps, "overrides": overrides,
+               "log_std": round(model.policy.log_std.mean().item(), 3),
                **{k: v for k, v in summary.items() if isinstance(v, (int, float))}}
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")

@@ -232,36 +232,71 @@ class ReactiveAssignAndGo(AssignAndGo):
     out as :meth:`AssignAndGo._ring` lays them out around the obstacles the agent sees. At every
     step each agent matches the agents it sees (itself included) to places at minimum total
     distance (:func:`hungarian`) and heads for its own place, with :class:`AssignAndGo`'s
-    repulsion. Agents that see the same agents and obstacles agree; as they gather at the pools
-    they come to see one another, so their plans converge and no pool is left with more than its
-    places. A pool's ring depends only on the obstacles within its largest radius plus ``margin``
-    collision radii of the pool, so all the agents close enough to see those obstacles lay it out
-    alike.
+    repulsion from the agents and obstacles it sees. Agents that see the same agents and
+    obstacles agree; as they gather at the pools they come to see one another, so their plans
+    converge and no pool is left with more than its places. A pool's ring depends only on the
+    obstacles within its largest radius plus ``margin`` collision radii of the pool, so all the
+    agents close enough to see those obstacles lay it out alike.
+
+    Each command is a function of one agent's view alone (:meth:`command`): :meth:`act` builds
+    the views from the true state, :meth:`act_on_observations` from observation rows; the two
+    give the same commands up to the observations' float32 rounding.
     """
 
     def reset(self, env: Any) -> None:
         self.spots = None
 
     def act(self, env: Any) -> np.ndarray:
-        self.spots = self._replan(env)
-        return super().act(env)
-
-    def _replan(self, env: Any) -> np.ndarray:
-        """The ``(N, 2)`` place each agent takes in the plan of what it sees now."""
         positions, pools, obstacles = env.agent_positions, env.pool_positions, env.obstacle_positions
-        places_per_pool = -(-len(positions) // len(pools))
         sees = np.linalg.norm(positions[:, None] - positions[None], axis=-1) <= env.visual_range  # (N, N)
+        np.fill_diagonal(sees, False)
         sees_obstacle = np.linalg.norm(positions[:, None] - obstacles[None], axis=-1) <= env.visual_range  # (N, O)
-        spots = np.empty_like(positions)
-        for i in range(len(positions)):  # each agent's own plan (a scripted reference, not a policy)
-            places = np.concatenate([self._ring(env, pool, places_per_pool, obstacles[sees_obstacle[i]])
-                                     for pool in pools])  # (pools * places_per_pool, 2)
-            members = np.flatnonzero(sees[i])
-            cost = np.zeros((len(places), len(places)))  # rows past the members: free places, cost 0
-            cost[: len(members)] = np.linalg.norm(positions[members][:, None] - places[None], axis=-1)
-            rows, cols = hungarian(cost)
-            spots[i] = places[cols[rows == np.searchsorted(members, i)][0]]
-        return spots
+        return np.stack([self.command(env, positions[i], positions[sees[i]], pools, obstacles[sees_obstacle[i]],
+                                      len(positions)) for i in range(len(positions))])  # a scripted reference
+
+    def act_on_observations(self, env: Any, rows: np.ndarray, layout: Any, n_agents: int) -> np.ndarray:
+        """The commands of the agents whose local observations are ``rows``.
+
+        :param env: the task's constants (``collision_radius``, ``pool_radius``, ``dt``, ``v_max``)
+        :param rows: ``(B, layout.size)`` local observation rows (:mod:`envs.layout`)
+        :param layout: their :class:`~envs.layout.GraphLayout`
+        :param n_agents: the team size ``N``
+        :return: ``(B, 2)`` commands
+        """
+        ego, slots = layout.split(np.asarray(rows, dtype=np.float64))
+        fields, types = layout.offsets(), np.array(layout.slot_types)
+        present = slots[..., fields["present"]][..., 0] > 0.5  # (B, S)
+        bodies = ego[:, None, :2] + slots[..., fields["rel_pos"]]  # (B, S, 2) absolute positions
+        pool_slots = types == "pool"
+        if not present[:, pool_slots].all():
+            raise ValueError("every pool must be observed (pool_visual_range=inf) to plan from observations")
+        return np.stack([self.command(env, ego[b, :2], bodies[b, present[b] & (types == "agent")],
+                                      bodies[b, pool_slots], bodies[b, present[b] & (types == "obstacle")], n_agents)
+                         for b in range(len(rows))]).reshape(len(rows), 2)
+
+    def command(self, env: Any, own: np.ndarray, others: np.ndarray, pools: np.ndarray, obstacles: np.ndarray,
+                n_agents: int) -> np.ndarray:
+        """One agent's ``(2,)`` command from its view: its position, the agents and obstacles it
+        sees, every pool, and the team size."""
+        velocity = _towards(own, self.place(env, own, others, pools, obstacles, n_agents), env)
+        away = own - np.concatenate([others, obstacles]).reshape(-1, 2)  # (seen bodies, 2)
+        distance = np.linalg.norm(away, axis=-1)
+        reach = self.margin * env.collision_radius
+        near = (distance < reach) & (distance > 1e-9)
+        push = np.where(near, (reach - distance) / (reach - env.collision_radius / 2) / np.maximum(distance, 1e-9), 0.0)
+        velocity = velocity + self.push * env.v_max.min() * (push[:, None] * away).sum(0)
+        return _into_box(velocity, env.v_max)
+
+    def place(self, env: Any, own: np.ndarray, others: np.ndarray, pools: np.ndarray, obstacles: np.ndarray,
+              n_agents: int) -> np.ndarray:
+        """The ``(2,)`` place the agent at ``own`` takes in the plan of what it sees."""
+        places_per_pool = -(-n_agents // len(pools))
+        places = np.concatenate([self._ring(env, pool, places_per_pool, obstacles) for pool in pools])
+        members = np.concatenate([own[None], others])  # the agent itself is member 0
+        cost = np.zeros((len(places), len(places)))  # rows past the members: free places, cost 0
+        cost[: len(members)] = np.linalg.norm(members[:, None] - places[None], axis=-1)
+        rows, cols = hungarian(cost)
+        return places[cols[rows == 0][0]]
 
 
 #: the reference of each task (the normalised score's 1.0)

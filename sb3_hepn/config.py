@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ from typing import Any
 import yaml
 
 from envs import TASKS, make_parallel_env
+from sb3_hepn.experts import EXPERTS
 from sb3_hepn.schema import ALGO_FIELDS, POLICY_FIELDS, ZOO_FIELDS, Field, FieldError, check, to_yaml
 
 #: the shipped configs, one ``<task>.yml`` per task (package data; the repository's ``zoo_configs/``)
@@ -44,6 +46,9 @@ PRESETS: dict[str, dict[str, Any]] = {
                "critic_learning_rate": "lin_5e-4", "clip_range": 0.2, "clip_range_vf": 0.2, "ent_coef": 0.01,
                "vf_coef": 1.0, "gamma": 0.99, "gae_lambda": 0.95, "huber_delta": 10.0, "max_grad_norm": 10.0,
                "critic_max_grad_norm": 10.0},
+    # learning from the team reward alone: no expert guidance, PPO's own noise and entropy bonus
+    # (what the learning grid trains every method with; docs/method.md, "Expert guidance")
+    "reward_only": {"expert": None, "imitation_coef": 0.0, "ent_coef": 0.01, "policy_kwargs": {"log_std_init": -0.5}},
 }
 #: the key of an env id's shared settings
 DEFAULTS_KEY = "defaults"
@@ -283,8 +288,22 @@ def validate_section(section: dict[str, Any], task: str, algo: str, where: str) 
         if key in spec.fixed:
             raise ConfigError(f"{where}.{key}: fixed to {spec.fixed[key]!r} by the method {algo!r}")
         algo_kwargs[key] = _checked(ALGO_FIELDS, key, value, where)
+    _check_expert(task, env, algo_kwargs, where)
     _check_resources(env, n_envs, algo_kwargs.get("n_steps", algo_params["n_steps"].default), where)
     return RunConfig(task, algo, env_id(task), n_timesteps, policy, n_envs, env_kwargs, policy_kwargs, algo_kwargs)
+
+
+def _check_expert(task: str, env: Any, algo_kwargs: dict[str, Any], where: str) -> None:
+    """An ``expert`` plays the task, sees every pool, and comes with a positive ``imitation_coef``,
+    and only with one."""
+    expert, coef = algo_kwargs.get("expert"), algo_kwargs.get("imitation_coef", 0.0)
+    if expert is not None and EXPERTS[expert][0] != task:
+        raise ConfigError(f"{where}.expert: {expert!r} plays {EXPERTS[expert][0]}, not {task}")
+    if expert is not None and getattr(env, "pool_visual_range", math.inf) != math.inf:
+        raise ConfigError(f"{where}.expert: {expert!r} plans from every pool; it needs pool_visual_range: .inf")
+    if (expert is None) != (coef == 0.0):
+        raise ConfigError(f"{where}: expert and imitation_coef go together (an expert with imitation_coef > 0, "
+                          f"or neither); got expert {expert!r}, imitation_coef {coef!r}")
 
 
 #: the most VecEnv rows (copies x agents), and the largest rollout buffer (bytes of observations)

@@ -327,7 +327,8 @@ class GCSPolicy(MAPPOMlpPolicy):
                 module.last_auxiliary_loss = None
         features = self._features(obs)
         self._check_rows(features, team_size)
-        distribution = self._distribution(self.actor.conditional_means(features[:, self._actor_slice], actions))
+        self.last_mean_actions = self.actor.conditional_means(features[:, self._actor_slice], actions)
+        distribution = self._distribution(self.last_mean_actions)
         return self._normalized_values(features), distribution.log_prob(actions), distribution.entropy()
 
     def predict_local(

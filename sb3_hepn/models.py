@@ -20,6 +20,7 @@ from stable_baselines3.common.save_util import recursive_getattr
 
 from sb3_hepn.algos import ALGOS
 from sb3_hepn.config import ConfigError, RunConfig, env_id, read_run_config, validate_section
+from sb3_hepn.experts import make_expert
 from sb3_hepn.run_files import MANIFEST, checkpoints, config_errors, read_manifest, sha256
 from sb3_hepn.vec_env import make_vec_env
 
@@ -35,6 +36,8 @@ def build_model(config: RunConfig, seed: int, tensorboard_log: str | None = None
     venv = make_vec_env(config.task, config.n_envs, config.env_kwargs, seed=seed)
     policy_kwargs = dict(config.policy_kwargs, layout=venv.layout)
     kwargs = {**config.algo_kwargs, **spec.fixed}
+    if kwargs.get("expert") is not None:  # the config names the expert; the trainer takes the labeller
+        kwargs["expert"] = make_expert(kwargs["expert"], config.task, config.env_kwargs, venv.layout)
     return spec.algorithm(config.policy, venv, policy_kwargs=policy_kwargs, seed=seed,
                           tensorboard_log=tensorboard_log, verbose=verbose, **kwargs)
 

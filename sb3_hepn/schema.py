@@ -19,6 +19,8 @@ import torch as th
 from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
+from sb3_hepn.experts import EXPERTS
+
 #: names the configs may use for classes
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     cls.__name__: cls for cls in (nn.ReLU, nn.Tanh, nn.SiLU, nn.ELU, nn.GELU, nn.LeakyReLU)
@@ -104,6 +106,8 @@ ALGO_FIELDS: dict[str, Field] = {
     "critic_max_grad_norm": _positive(1e6, optional=True),
     "huber_delta": _positive(1e6, optional=True),
     "partition_coef": _nonnegative(1e6),
+    "expert": Field("choice", choices=tuple(EXPERTS), optional=True),
+    "imitation_coef": Field("schedule", 0.0, 1e6),
     "gradient_chunk_size": Field("int", 1, 100_000_000, optional=True),
     "target_kl": _positive(1e3, optional=True),
     "stats_window_size": Field("int", 1, 1_000_000),

@@ -99,7 +99,9 @@ def _policy_for(key: str) -> tuple[str, str]:
 
 def _cases(seed: int, n: int):
     rng = random.Random(seed)
-    fields = [("algo", k, f) for k, f in ALGO_FIELDS.items() if k != "partition_coef"] + \
+    # expert and imitation_coef are valid only together: tests/test_expert_guidance.py generates those
+    paired = ("partition_coef", "expert", "imitation_coef")
+    fields = [("algo", k, f) for k, f in ALGO_FIELDS.items() if k not in paired] + \
              [("zoo", k, f) for k, f in ZOO_FIELDS.items()] + [("policy", k, f) for k, f in POLICY_FIELDS.items()]
     for _ in range(n):
         where, key, field = rng.choice(fields)

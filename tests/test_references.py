@@ -164,13 +164,36 @@ def test_reactive_assign_and_go_acts_on_what_each_agent_sees(rng) -> None:
     assert changed > 10
 
 
+def test_reactive_assign_and_go_plans_the_same_from_observations(rng) -> None:
+    """From each agent's observation row alone (no state) the commands are the state-based ones, on
+    random states with random team sizes, pools, obstacles and visual ranges (float32 rows: equal to
+    1e-4, and a command that differs more would have to sit on a tie of the matching)."""
+    differ = 0
+    for _ in range(60):
+        n = int(rng.integers(2, 9))
+        env = _resource_state(rng, n, n_pools=int(rng.integers(1, 4)), n_obstacles=int(rng.integers(0, 4)),
+                              visual_range=float(rng.uniform(0.3, 3.0)))
+        rows = env.observation_rows.copy()
+        from_rows = ReactiveAssignAndGo().act_on_observations(env, rows, env.observation_layout, n)
+        from_state = ReactiveAssignAndGo().act(env)
+        differ += int((np.abs(from_rows - from_state) > 1e-4).any())
+        assert np.abs(from_rows - from_state).max() < 1e-4 or differ <= 1
+    assert differ <= 1
+    env = _resource_state(rng, 4, pool_visual_range=0.5)  # a pool out of sight: no plan
+    with pytest.raises(ValueError, match="every pool"):
+        ReactiveAssignAndGo().act_on_observations(env, env.observation_rows,
+                                                  env.observation_layout, 4)
+
+
 def test_reactive_assign_and_go_fills_each_pool_to_its_places(rng) -> None:
     """With the whole team in sight, every agent's plan is the same matching: distinct places, at most
     ``ceil(N / pools)`` per pool, of minimum total distance among the places' assignments."""
     for _ in range(30):
         n, pools = int(rng.integers(2, 8)), int(rng.integers(1, 4))
         env = _resource_state(rng, n, n_pools=pools, visual_range=10.0)
-        spots = ReactiveAssignAndGo()._replan(env)
+        positions, expert = env.agent_positions, ReactiveAssignAndGo()
+        spots = np.stack([expert.place(env, positions[i], np.delete(positions, i, 0), env.pool_positions,
+                                       env.obstacle_positions, n) for i in range(n)])
         assert len(np.unique(spots.round(12), axis=0)) == n
         pool = np.linalg.norm(spots[:, None] - env.pool_positions[None], axis=-1).argmin(1)
         assert np.bincount(pool, minlength=pools).max() <= -(-n // pools)

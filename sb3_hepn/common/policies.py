@@ -143,6 +143,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         self.dist_kwargs = None
         self.action_dim = int(np.prod(action_space.shape))
         self.action_dist = DiagGaussianDistribution(self.action_dim)
+        self.last_mean_actions: th.Tensor | None = None  # set by evaluate_actions_normalized
         self._build(lr_schedule)
 
     # ------------------------------------------------------------------ construction
@@ -268,7 +269,8 @@ class MAPPOPolicy(ActorCriticPolicy):
         return super()._apply(fn, *args, **kwargs)
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**super().__getstate__(), "_actor_traces": {}}  # traces are a cache: never pickled
+        # traces are a cache, the last means belong to one forward pass: neither is pickled
+        return {**super().__getstate__(), "_actor_traces": {}, "last_mean_actions": None}
 
     def _features(self, obs: PyTorchObs) -> th.Tensor:
         return self.extract_features(obs, self.features_extractor)  # type: ignore[return-value]
@@ -350,7 +352,8 @@ class MAPPOPolicy(ActorCriticPolicy):
         """Like :meth:`evaluate_actions`, with the critic's *normalised* values (the trainer's).
 
         Clears every ``last_auxiliary_loss`` first, so that :meth:`auxiliary_losses` afterwards
-        refers to this forward pass.
+        refers to this forward pass, and keeps the action means in ``last_mean_actions`` (the
+        trainer's imitation term reads them).
 
         :param obs: observation rows
         :param actions: actions to evaluate
@@ -363,7 +366,8 @@ class MAPPOPolicy(ActorCriticPolicy):
             if getattr(module, "last_auxiliary_loss", None) is not None:
                 module.last_auxiliary_loss = None
         features = self._features(obs)
-        distribution = self._distribution(self._mean_actions(features))
+        self.last_mean_actions = self._mean_actions(features)
+        distribution = self._distribution(self.last_mean_actions)
         return self._normalized_values(features, team_size), distribution.log_prob(actions), distribution.entropy()
 
     def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:

@@ -3,14 +3,26 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from typing import NamedTuple
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import RolloutBuffer
-from stable_baselines3.common.type_aliases import RolloutBufferSamples
 
 #: ``(observation rows, team_size) -> de-normalised values (rows,)``
 ValueFunction = Callable[[np.ndarray, "int | None"], np.ndarray]
+
+
+class TeamRolloutSamples(NamedTuple):
+    """SB3's ``RolloutBufferSamples`` plus the expert's command of each row (zeros without an expert)."""
+
+    observations: th.Tensor
+    actions: th.Tensor
+    old_values: th.Tensor
+    old_log_prob: th.Tensor
+    advantages: th.Tensor
+    returns: th.Tensor
+    expert_actions: th.Tensor
 
 
 def whole_teams(rows: int, team_size: int | None) -> int:
@@ -26,6 +38,8 @@ class TeamRolloutBuffer(RolloutBuffer):
       one and on the final observations of truncated episodes (:meth:`add_truncation`) in
       large batches. The critic does not change during a rollout, so these are the values that
       SB3 computes step by step, bootstrap at time limits included.
+    - **Expert labels.** :meth:`add_expert_actions` stores a scripted expert's command for the
+      rows about to be added (the targets of HEPNPPO's imitation term).
     - **Whole-team minibatches.** With ``team_size``, :meth:`get` shuffles whole team states:
       each minibatch holds teams with their rows in agent order (row ``k * N + a`` is agent
       ``a`` of team ``k``), so a team critic evaluates one graph per team. Without it, the
@@ -37,6 +51,11 @@ class TeamRolloutBuffer(RolloutBuffer):
     def reset(self) -> None:
         super().reset()
         self.truncations: list[tuple[int, int, np.ndarray]] = []  # (step, row, final observation)
+        self.expert_actions = np.zeros_like(self.actions, dtype=np.float32)
+
+    def add_expert_actions(self, commands: np.ndarray) -> None:
+        """Store the expert's ``(n_envs, action_dim)`` commands for the step about to be added."""
+        self.expert_actions[self.pos] = np.asarray(commands, dtype=np.float32).reshape(self.expert_actions.shape[1:])
 
     def add_truncation(self, row: int, final_observation: np.ndarray) -> None:
         """Record that row ``row``'s episode was truncated at the step about to be added.
@@ -63,7 +82,7 @@ class TeamRolloutBuffer(RolloutBuffer):
                 self.rewards[step, row] += self.gamma * value
         return th.as_tensor(values[-self.n_envs :])
 
-    def get(self, batch_size: int | None = None, team_size: int | None = None) -> Iterator[RolloutBufferSamples]:
+    def get(self, batch_size: int | None = None, team_size: int | None = None) -> Iterator[TeamRolloutSamples]:
         """Shuffled minibatches of ``batch_size`` rows (all rows: one minibatch).
 
         :param batch_size: rows per minibatch; with ``team_size`` a multiple of it
@@ -83,17 +102,18 @@ class TeamRolloutBuffer(RolloutBuffer):
         for start in range(0, len(rows), batch_size):
             yield self.samples(rows[start : start + batch_size])
 
-    def samples(self, rows: np.ndarray) -> RolloutBufferSamples:
+    def samples(self, rows: np.ndarray) -> TeamRolloutSamples:
         """The samples at flat ``(step, env)`` indices ``rows`` (``step * n_envs + env``)."""
 
         def flat(array: np.ndarray) -> np.ndarray:
             return array.reshape(self.buffer_size * self.n_envs, *array.shape[2:])
 
-        return RolloutBufferSamples(
+        return TeamRolloutSamples(
             self.to_torch(flat(self.observations)[rows]),
             self.to_torch(flat(self.actions)[rows].astype(np.float32, copy=False)),
             self.to_torch(flat(self.values)[rows]),
             self.to_torch(flat(self.log_probs)[rows]),
             self.to_torch(flat(self.advantages)[rows]),
             self.to_torch(flat(self.returns)[rows]),
+            self.to_torch(flat(self.expert_actions)[rows]),
         )

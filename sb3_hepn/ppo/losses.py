@@ -5,10 +5,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import torch as th
-from stable_baselines3.common.type_aliases import RolloutBufferSamples
 from torch.nn import functional as F
 
 if TYPE_CHECKING:
+    from sb3_hepn.ppo.buffers import TeamRolloutSamples
     from sb3_hepn.ppo.ppo import HEPNPPO
 
 
@@ -20,12 +20,14 @@ def value_error_loss(error: th.Tensor, huber_delta: float | None) -> th.Tensor:
     return F.huber_loss(error, th.zeros_like(error), reduction="none", delta=huber_delta)
 
 
-def mappo_losses(model: HEPNPPO, batch: RolloutBufferSamples, rows: slice, advantages: th.Tensor,
-                 clip_range: float, clip_range_vf: float | None, team_size: int | None) -> dict[str, th.Tensor]:
+def mappo_losses(model: HEPNPPO, batch: TeamRolloutSamples, rows: slice, advantages: th.Tensor,
+                 clip_range: float, clip_range_vf: float | None, team_size: int | None,
+                 imitation_coef: float = 0.0) -> dict[str, th.Tensor]:
     """The named losses of minibatch rows ``rows``; ``"loss"`` is their weighted total::
 
         loss = policy_loss + ent_coef * entropy_loss + vf_coef * value_loss
                + partition_coef * partition_loss + (any other auxiliary loss)
+               + imitation_coef * imitation_loss
 
     :param model: the algorithm (its policy and loss coefficients)
     :param batch: the minibatch
@@ -34,6 +36,8 @@ def mappo_losses(model: HEPNPPO, batch: RolloutBufferSamples, rows: slice, advan
     :param clip_range: PPO's clipping parameter
     :param clip_range_vf: value clipping in normalised units (``None``: none)
     :param team_size: the rows come in whole teams of this many agents (``None``: row by row)
+    :param imitation_coef: weight of the squared distance between the action means and the
+        expert's commands (``batch.expert_actions``); 0: no imitation term
     """
     policy = model.policy
     values, log_prob, entropy = policy.evaluate_actions_normalized(batch.observations[rows], batch.actions[rows],
@@ -63,6 +67,12 @@ def mappo_losses(model: HEPNPPO, batch: RolloutBufferSamples, rows: slice, advan
     loss = policy_loss + model.ent_coef * entropy_loss + model.vf_coef * value_loss
     for name, aux_loss in auxiliary.items():
         loss = loss + (model.partition_coef if name == "partition_loss" else 1.0) * aux_loss
+
+    # Deviation from MAPPO: the expert's commands as regression targets of the action means
+    if imitation_coef > 0:
+        imitation_loss = (policy.last_mean_actions - batch.expert_actions[rows]).pow(2).sum(-1).mean()
+        auxiliary = {**auxiliary, "imitation_loss": imitation_loss}
+        loss = loss + imitation_coef * imitation_loss
 
     with th.no_grad():
         clip_fraction = th.mean((th.abs(ratio - 1) > clip_range).float())

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 from collections import defaultdict
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -91,6 +92,10 @@ class HEPNPPO(PPO):
     :param huber_delta: delta of the Huber value loss; ``None``: squared error ``0.5 e**2``
     :param partition_coef: weight of the policy's ``partition_loss`` (HEPN's Eq. 11); other
         auxiliary losses (ESP's ``consistency_loss``) carry their own weights
+    :param expert: a scripted expert that labels observation rows with its commands
+        (:class:`~sb3_hepn.experts.ObservationExpert`); ``None``: no imitation term
+    :param imitation_coef: weight of the imitation term ``||mean - expert command||^2`` (a float
+        or an SB3 schedule); must be positive with an expert and 0 without one
     :param gradient_chunk_size: if set, evaluate each minibatch in chunks of at most this many
         rows and accumulate the gradients: the same update, with bounded memory
     :param rollout_buffer_class: a :class:`~sb3_hepn.ppo.buffers.TeamRolloutBuffer` (subclass)
@@ -129,6 +134,8 @@ class HEPNPPO(PPO):
         critic_max_grad_norm: float | None = 10.0,
         huber_delta: float | None = 10.0,
         partition_coef: float = 1.0,
+        expert: Callable[[np.ndarray], np.ndarray] | None = None,
+        imitation_coef: float | Schedule = 0.0,
         gradient_chunk_size: int | None = None,
         rollout_buffer_class: type[TeamRolloutBuffer] | None = None,
         rollout_buffer_kwargs: dict[str, Any] | None = None,
@@ -162,6 +169,10 @@ class HEPNPPO(PPO):
             raise ValueError(f"huber_delta must be None or > 0, got {huber_delta!r}")
         if not partition_coef >= 0:
             raise ValueError(f"partition_coef must be >= 0, got {partition_coef!r}")
+        if isinstance(imitation_coef, (int, float)) and (
+                not imitation_coef >= 0 or (expert is None) != (imitation_coef == 0)):
+            raise ValueError(f"imitation_coef must be > 0 with an expert and 0 without one, got {imitation_coef!r} "
+                             f"with expert {expert!r}")
         if self.env is not None:
             buffer_size = self.env.num_envs * self.n_steps
             if normalize_advantage and min(buffer_size, batch_size or buffer_size) < 2:
@@ -180,6 +191,7 @@ class HEPNPPO(PPO):
         self.normalize_advantage, self.huber_delta = normalize_advantage, huber_delta
         self.critic_learning_rate, self.critic_max_grad_norm = critic_learning_rate, critic_max_grad_norm
         self.partition_coef, self.gradient_chunk_size = partition_coef, gradient_chunk_size
+        self.expert, self.imitation_coef = expert, imitation_coef
         if _init_setup_model:
             self._setup_model()
 
@@ -219,8 +231,9 @@ class HEPNPPO(PPO):
             critic_lr_schedule=self.critic_lr_schedule, **self.policy_kwargs,
         )
         self.policy = self.policy.to(self.device)
-        # as PPO._setup_model: schedules for policy and value clipping
+        # as PPO._setup_model: schedules for policy and value clipping (and the imitation weight)
         self.clip_range = FloatSchedule(self.clip_range)
+        self.imitation_coef = FloatSchedule(self.imitation_coef)
         if self.clip_range_vf is not None:
             if isinstance(self.clip_range_vf, (float, int)):
                 assert self.clip_range_vf > 0, "`clip_range_vf` must be positive, pass `None` to deactivate vf clipping"
@@ -319,6 +332,8 @@ class HEPNPPO(PPO):
             if not callback.on_step():
                 return False
             self._update_info_buffer(infos, dones)
+            if self.expert is not None:  # Deviation: the expert's commands at the observed rows
+                rollout_buffer.add_expert_actions(self.expert(self._last_obs))
             for row in np.flatnonzero(dones):
                 final = infos[row].get("terminal_observation")
                 if final is not None and infos[row].get("TimeLimit.truncated", False):
@@ -340,6 +355,7 @@ class HEPNPPO(PPO):
 
             loss = policy_loss + ent_coef * entropy_loss + vf_coef * value_loss
                    + partition_coef * partition_loss + (other auxiliary losses)
+                   + imitation_coef * imitation_loss        (with an expert)
 
         Actor and critic share no parameters, so one backward pass gives both networks their
         MAPPO gradients; each optimizer then steps once per minibatch.
@@ -350,6 +366,7 @@ class HEPNPPO(PPO):
         clip_range_vf = None
         if self.clip_range_vf is not None:
             clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
+        imitation_coef = self.imitation_coef(self._current_progress_remaining)  # type: ignore[operator]
 
         buffer = self.rollout_buffer
         # Deviation from MAPPO: ValueNorm is updated once per update, not in every minibatch
@@ -377,7 +394,7 @@ class HEPNPPO(PPO):
                 for start in range(0, n_rows, chunk):
                     weight = min(chunk, n_rows - start) / n_rows
                     losses = mappo_losses(self, batch, slice(start, start + chunk), advantages, clip_range,
-                                          clip_range_vf, team_size)
+                                          clip_range_vf, team_size, imitation_coef if self.expert else 0.0)
                     (losses["loss"] * weight).backward()
                     for name, value in losses.items():
                         stats[name] += weight * float(value.item())
@@ -405,6 +422,8 @@ class HEPNPPO(PPO):
             if not continue_training:
                 break
         self._log_update(logs, approx_kl_divs, clip_range, clip_range_vf)
+        if self.expert is not None:
+            self.logger.record("train/imitation_coef", imitation_coef)
 
     def _log_update(self, logs: dict[str, list[float]], last_kls: list[float], clip_range: float,
                     clip_range_vf: float | None) -> None:

@@ -1,0 +1,111 @@
+"""HEPNPPO's imitation term: the expert's labels in the rollout, the loss, its checks, save and load."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_hepn.config import ConfigError, default_config, load_config
+from sb3_hepn.experts import EXPERTS, ObservationExpert
+from sb3_hepn.models import build_model
+from sb3_hepn.ppo import HEPNPPO
+from sb3_hepn.ppo.losses import mappo_losses
+from tests.mappo_helpers import collect
+
+TASK = "resource_collection"
+GUIDED = {"expert": "reactive_assign_and_go", "imitation_coef": 2.0, "n_envs": 2, "n_steps": 8,
+          "env_kwargs": {"n_agents": 3, "max_cycles": 20}}
+
+
+def _model(algo: str = "hepn", **overrides):
+    th.manual_seed(0)
+    return build_model(load_config(default_config(TASK), TASK, algo, {**GUIDED, **overrides}), seed=3)
+
+
+def _rows(buffer) -> tuple[np.ndarray, np.ndarray]:
+    return buffer.observations.reshape(-1, buffer.observations.shape[-1]), buffer.expert_actions.reshape(-1, 2)
+
+
+@pytest.mark.parametrize("algo", ["hepn", "mlp"])
+def test_rollout_stores_the_experts_commands_at_each_observed_row(algo: str) -> None:
+    """Every stored row carries the expert's command at that very observation (replayed), and
+    those commands are the scripted policy's on the env's state (moving, in the box)."""
+    model = _model(algo)
+    assert isinstance(model.expert, ObservationExpert)
+    collect(model)
+    rows, labels = _rows(model.rollout_buffer)
+    np.testing.assert_array_equal(labels, model.expert(rows))
+    assert np.abs(labels).max() <= 1.0 + 1e-6 and (np.linalg.norm(labels, axis=1) > 1e-3).mean() > 0.5
+    assert len(np.unique(labels.round(5), axis=0)) > len(labels) // 2  # one command per row, not a constant
+
+
+def test_imitation_term_is_the_squared_distance_to_the_expert_and_pulls_the_means_to_it() -> None:
+    model = _model(learning_rate=1e-3, ent_coef=0.0)
+    collect(model)
+    buffer = model.rollout_buffer
+    batch = next(buffer.get(None, model._team_size()))
+    advantages = batch.advantages
+    everything = slice(0, len(advantages))
+    base = mappo_losses(model, batch, everything, advantages, 0.2, 0.2, None, 0.0)
+    guided = mappo_losses(model, batch, everything, advantages, 0.2, 0.2, None, 3.0)
+    mean = model.policy.get_distribution(batch.observations).distribution.mean
+    distance = ((mean - batch.expert_actions) ** 2).sum(-1).mean()
+    assert "imitation_loss" not in base
+    assert guided["imitation_loss"].item() == pytest.approx(distance.item(), rel=1e-5)
+    assert (guided["loss"] - base["loss"]).item() == pytest.approx(3.0 * distance.item(), rel=1e-4)
+
+    rows, labels = _rows(buffer)
+
+    def error() -> float:
+        with th.no_grad():
+            means = model.policy.get_distribution(th.as_tensor(rows)).distribution.mean.numpy()
+        return float(((means - labels) ** 2).sum(-1).mean())
+
+    before = error()
+    model.imitation_coef = lambda _: 100.0
+    for _ in range(4):
+        model.train()
+    assert error() < 0.5 * before
+    assert "train/imitation_loss" in model.logger.name_to_value
+
+
+def test_expert_settings_are_checked(rng) -> None:
+    """Random bad combinations fail at the config with one line naming the key; good ones build."""
+    experts = [*EXPERTS, "chase", "", "Reactive_Assign_And_Go", 3]
+    tasks = ["rendezvous", "pursuit", TASK]
+    bad = 0
+    for _ in range(40):
+        task = str(rng.choice(tasks))
+        expert = experts[int(rng.integers(len(experts)))] if rng.random() < 0.8 else None
+        coef = float(rng.choice([0.0, -1.0, 0.5, 2e6, 1.0]))
+        overrides = {"imitation_coef": coef, **({"expert": expert} if expert is not None else {})}
+        if task == TASK and rng.random() < 0.3:
+            overrides["env_kwargs"] = {"pool_visual_range": 1.0}
+        valid = (expert is None and coef == 0.0) or (
+            expert in EXPERTS and EXPERTS[expert][0] == task and 0 < coef <= 1e6 and "env_kwargs" not in overrides)
+        if valid:
+            load_config(default_config(task), task, "hepn", overrides)
+            continue
+        bad += 1
+        with pytest.raises(ConfigError) as error:
+            load_config(default_config(task), task, "hepn", overrides)
+        message = str(error.value)
+        assert "\n" not in message and ("expert" in message or "imitation_coef" in message), message
+    assert bad > 20
+    model = _model()
+    for expert, coef in ((None, 1.0), (model.expert, 0.0), (model.expert, -1.0)):
+        with pytest.raises(ValueError, match="imitation_coef"):
+            HEPNPPO("HEPNPolicy", model.env, expert=expert, imitation_coef=coef)
+
+
+def test_save_and_load_restore_the_expert_and_its_weight(tmp_path) -> None:
+    model = _model(imitation_coef="lin_4.0")
+    collect(model)
+    model.save(tmp_path / "model.zip")
+    loaded = HEPNPPO.load(tmp_path / "model.zip", env=model.env)
+    rows, _ = _rows(model.rollout_buffer)
+    np.testing.assert_array_equal(loaded.expert(rows), model.expert(rows))
+    assert (loaded.imitation_coef(1.0), loaded.imitation_coef(0.5)) == (4.0, 2.0)
+    for_rows = [m.predict(rows, deterministic=True)[0] for m in (loaded, model)]
+    np.testing.assert_array_equal(*for_rows)
