@@ -192,3 +192,48 @@ def resource_terms(agents, pools, obstacles, pool_radius, collision_radius):
             if np.sqrt(dx * dx + dy * dy) < collision_radius:
                 collisions += 1
     return nearest_sum, collisions, counts
+
+
+@numba.njit(cache=True)
+def min_cost_matching(cost):
+    """Minimum-cost perfect matching of the rows of a square ``cost`` matrix to its columns
+    (Kuhn-Munkres with potentials, O(n^3); ties go to the lowest column index).
+
+    :return: ``(n,)`` the row matched to each column
+    """
+    n = cost.shape[0]
+    u = np.zeros(n + 1)
+    v = np.zeros(n + 1)
+    match = np.zeros(n + 1, dtype=np.int64)  # match[j]: the row (1-based) matched to column j
+    way = np.zeros(n + 1, dtype=np.int64)
+    minv = np.empty(n + 1)
+    used = np.zeros(n + 1, dtype=np.bool_)
+    for i in range(1, n + 1):
+        match[0] = i
+        j0 = 0
+        minv[:] = np.inf
+        used[:] = False
+        way[:] = 0
+        while match[j0] != 0:
+            used[j0] = True
+            i0 = match[j0]
+            delta, j1 = np.inf, 0
+            for j in range(1, n + 1):
+                if not used[j]:
+                    reduced = cost[i0 - 1, j - 1] - u[i0] - v[j]
+                    if reduced < minv[j]:
+                        minv[j], way[j] = reduced, j0
+                    if minv[j] < delta:
+                        delta, j1 = minv[j], j
+            for j in range(n + 1):
+                if used[j]:
+                    u[match[j]] += delta
+                    v[j] -= delta
+                else:
+                    minv[j] -= delta
+            j0 = j1
+        while j0:
+            j1 = way[j0]
+            match[j0] = match[j1]
+            j0 = j1
+    return match[1:] - 1

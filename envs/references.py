@@ -27,6 +27,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from envs import kernels
+
 
 class Reference(Protocol):
     def reset(self, env: Any) -> None: ...
@@ -104,34 +106,13 @@ def _choices(p: int, k: int) -> list[tuple[int, ...]]:
 
 
 def hungarian(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Minimum-cost perfect matching of the rows of a square ``cost`` matrix (Kuhn-Munkres, O(n^3)).
+    """Minimum-cost perfect matching of the rows of a square ``cost`` matrix (Kuhn-Munkres, O(n^3),
+    compiled: :func:`envs.kernels.min_cost_matching`).
 
     :return: row indices and the column matched to each
     """
-    n = cost.shape[0]
-    u, v = np.zeros(n + 1), np.zeros(n + 1)
-    match = np.zeros(n + 1, dtype=int)  # match[j]: the row (1-based) matched to column j
-    for i in range(1, n + 1):
-        match[0], j0 = i, 0
-        minv, used, way = np.full(n + 1, np.inf), np.zeros(n + 1, dtype=bool), np.zeros(n + 1, dtype=int)
-        while match[j0] != 0:
-            used[j0] = True
-            i0 = match[j0]
-            free = ~used[1:]
-            reduced = cost[i0 - 1] - u[i0] - v[1:]
-            better = free & (reduced < minv[1:])
-            minv[1:][better], way[1:][better] = reduced[better], j0
-            j1 = 1 + int(np.argmin(np.where(free, minv[1:], np.inf)))
-            delta = minv[j1]
-            u[match[used]] += delta
-            v[used] -= delta
-            minv[1:][free] -= delta
-            j0 = j1
-        while j0:
-            j1 = way[j0]
-            match[j0], j0 = match[j1], j1
-    rows = match[1:] - 1
-    return rows, np.arange(n)
+    cost = np.ascontiguousarray(cost, dtype=np.float64)
+    return kernels.min_cost_matching(cost), np.arange(cost.shape[0])
 
 
 class AssignAndGo:
@@ -174,19 +155,23 @@ class AssignAndGo:
         """``k`` spots near ``centre``, ``spacing`` collision radii apart, as far from the obstacles
         (default: all of the env's) as a few rings and rotations inside the pool allow (then as close
         to the centre as possible)."""
+        return self._rings(env, centre[None], k, env.obstacle_positions if obstacles is None else obstacles)[0]
+
+    def _rings(self, env: Any, centres: np.ndarray, k: int, obstacles: np.ndarray) -> np.ndarray:
+        """:meth:`_ring` of each of the ``(P, 2)`` ``centres`` at once: ``(P, k, 2)`` spots."""
         cr = env.collision_radius
         smallest = 0.0 if k == 1 else self.spacing * cr / (2 * np.sin(np.pi / k))
         radii = np.unique(np.clip([smallest, 0.5 * env.pool_radius, 0.9 * env.pool_radius], smallest, None))
         turns = np.linspace(0, 2 * np.pi, 16, endpoint=False)
         angles = turns[:, None] + 2 * np.pi * np.arange(k) / k  # (T, k)
-        rings = centre + radii[:, None, None, None] * np.stack([np.cos(angles), np.sin(angles)], -1)  # (R, T, k, 2)
-        rings = rings.reshape(-1, k, 2)
-        obstacles = env.obstacle_positions if obstacles is None else obstacles
-        clearance = np.full(len(rings), np.inf) if len(obstacles) == 0 else np.linalg.norm(
-            rings[:, :, None] - obstacles[None, None], axis=-1).min(axis=(1, 2))
+        offsets = radii[:, None, None, None] * np.stack([np.cos(angles), np.sin(angles)], -1)  # (R, T, k, 2)
+        rings = centres[:, None, None] + offsets.reshape(1, -1, k, 2)  # (P, R * T, k, 2)
+        clearance = np.full(rings.shape[:2], np.inf) if len(obstacles) == 0 else np.linalg.norm(
+            rings[:, :, :, None] - obstacles[None, None, None], axis=-1).min(axis=(2, 3))  # (P, R * T)
         safe = np.minimum(clearance, self.margin * cr)  # beyond the margin, more clearance does not matter
-        best = np.lexsort((np.repeat(radii, len(turns)), -safe))[0]
-        return rings[best]
+        radius = np.repeat(radii, len(turns))
+        best = [np.lexsort((radius, -safe[p]))[0] for p in range(len(centres))]
+        return rings[np.arange(len(centres)), best]
 
     def act(self, env: Any) -> np.ndarray:
         if self.spots is None:
@@ -291,7 +276,7 @@ class ReactiveAssignAndGo(AssignAndGo):
               n_agents: int) -> np.ndarray:
         """The ``(2,)`` place the agent at ``own`` takes in the plan of what it sees."""
         places_per_pool = -(-n_agents // len(pools))
-        places = np.concatenate([self._ring(env, pool, places_per_pool, obstacles) for pool in pools])
+        places = self._rings(env, pools, places_per_pool, obstacles).reshape(-1, 2)  # pool by pool
         members = np.concatenate([own[None], others])  # the agent itself is member 0
         cost = np.zeros((len(places), len(places)))  # rows past the members: free places, cost 0
         cost[: len(members)] = np.linalg.norm(members[:, None] - places[None], axis=-1)
