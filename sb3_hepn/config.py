@@ -46,9 +46,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                "critic_learning_rate": "lin_5e-4", "clip_range": 0.2, "clip_range_vf": 0.2, "ent_coef": 0.01,
                "vf_coef": 1.0, "gamma": 0.99, "gae_lambda": 0.95, "huber_delta": 10.0, "max_grad_norm": 10.0,
                "critic_max_grad_norm": 10.0},
-    # learning from the team reward alone: no expert guidance, PPO's own noise and entropy bonus
-    # (what the learning grid trains every method with; docs/method.md, "Expert guidance")
-    "reward_only": {"expert": None, "imitation_coef": 0.0, "ent_coef": 0.01, "policy_kwargs": {"log_std_init": -0.5}},
+    # learning from the team reward alone: no expert guidance, and HEPNPPO's own noise, entropy
+    # bonus and partition loss (the learning grid trains every method so; docs/method.md, "Expert guidance")
+    "reward_only": {"expert": None, "imitation_coef": 0.0, "learning_rate": "lin_5e-4", "ent_coef": 0.01,
+                    "max_grad_norm": 10.0, "partition_coef": 1.0, "policy_kwargs": {"log_std_init": -0.5}},
 }
 #: the key of an env id's shared settings
 DEFAULTS_KEY = "defaults"
@@ -235,7 +236,9 @@ def load_config(path: str | Path, task: str, algo: str, overrides: dict[str, Any
         raise ConfigError(f"{path}: {env_id(task)}.{DEFAULTS_KEY}: expected a mapping")
     if not isinstance(section, dict):
         raise ConfigError(f"{path}: {env_id(task)}: no mapping for algo {algo!r}")
-    merged = merge_section(merge_section(shared, section), PRESETS.get(preset or "", {}))
+    # a preset's keys that the method fixes (hepn-nopart's partition_coef) are left to the method
+    settings = {k: v for k, v in PRESETS.get(preset or "", {}).items() if k not in ALGOS[algo].fixed}
+    merged = merge_section(merge_section(shared, section), settings)
     merged = merge_section(merged, overrides or {})
     return validate_section(merged, task, algo, f"{path}: {env_id(task)}.{algo}")
 

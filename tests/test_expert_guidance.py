@@ -109,3 +109,47 @@ def test_save_and_load_restore_the_expert_and_its_weight(tmp_path) -> None:
     assert (loaded.imitation_coef(1.0), loaded.imitation_coef(0.5)) == (4.0, 2.0)
     for_rows = [m.predict(rows, deterministic=True)[0] for m in (loaded, model)]
     np.testing.assert_array_equal(*for_rows)
+
+
+def test_reward_only_preset_is_the_trainers_defaults_and_leaves_unguided_configs_alone() -> None:
+    """``reward_only`` sets every key the guided recipe changes back to HEPNPPO's and the policy's
+    own defaults, so under it no config is guided and every shipped section that is not guided
+    resolves to what it resolves to without the preset (the grid's older cells still match)."""
+    import inspect
+
+    from envs import TASKS
+    from sb3_hepn.algos import ALGOS
+    from sb3_hepn.common.policies import MAPPOPolicy
+    from sb3_hepn.config import PRESETS
+
+    preset = PRESETS["reward_only"]
+    trainer = inspect.signature(HEPNPPO.__init__).parameters
+    policy = inspect.signature(MAPPOPolicy.__init__).parameters
+    resolved = load_config(default_config("rendezvous"), "rendezvous", "hepn", preset="reward_only")
+    for key in set(preset) - {"policy_kwargs"}:
+        default, value = trainer[key].default, resolved.algo_kwargs[key]
+        if callable(default):  # a schedule
+            assert [value(p) for p in (1.0, 0.5, 0.0)] == pytest.approx([default(p) for p in (1.0, 0.5, 0.0)])
+        else:
+            assert value == default, key
+    for key, value in preset["policy_kwargs"].items():
+        assert value == policy[key].default, key
+
+    def section(config) -> dict:
+        (algos,) = config.to_yaml_dict().values()
+        (settings,) = algos.values()
+        kwargs = {k: v for k, v in settings.get("policy_kwargs", {}).items() if k not in preset["policy_kwargs"]}
+        return {**{k: v for k, v in settings.items() if k not in preset}, "policy_kwargs": kwargs}
+
+    guided = 0
+    for task in TASKS:
+        for algo in ALGOS:
+            shipped = load_config(default_config(task), task, algo)
+            plain = load_config(default_config(task), task, algo, preset="reward_only")
+            assert plain.algo_kwargs.get("expert") is None and plain.algo_kwargs["imitation_coef"] == 0.0
+            if shipped.algo_kwargs.get("expert") is None:
+                assert not set(preset) & (set(shipped.algo_kwargs) | set(shipped.policy_kwargs)), (task, algo)
+                assert section(plain) == section(shipped), (task, algo)
+            else:
+                guided += 1
+    assert guided >= 1  # the shipped Resource Collection default is guided

@@ -14,8 +14,22 @@ resource_collection_v0:
       visual_range: 1.0
     n_steps: 50                   # steps per rollout and update (Table 1: 200)
     gradient_chunk_size: 4096     # the same update, evaluated in chunks of rows: bounded memory
-  hepn: {}                        # HEPNPolicy: hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters
-  hepn-nopart: {}                 # the same without the partition loss (the ablation)
+  # HEPNPolicy (hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters), guided by a scripted expert:
+  # from the team reward alone it stays at about half the reference's score (README, "Defaults").
+  # The imitation term pulls the mean command towards the decentralised ReactiveAssignAndGo's at the
+  # rollout's own observations (docs/method.md, "Expert guidance"); the low noise keeps the rollout
+  # near the deterministic policy's own states. `--preset reward_only` trains from the reward alone.
+  hepn:
+    n_timesteps: !!float 4e5      # about 3 min 45 s on this project's 2-core machine
+    expert: reactive_assign_and_go
+    imitation_coef: 10.0
+    learning_rate: lin_1e-3       # the actor's (Table 1: lin_5e-4)
+    max_grad_norm: 1.0            # the actor's gradient clipping (HARL: 10)
+    ent_coef: 0.0
+    partition_coef: 0.0           # the partition loss undoes the guided policy (README, "Defaults")
+    policy_kwargs:
+      log_std_init: -2.5
+  hepn-nopart: {}                 # HEPN without the partition loss, from the reward alone (the ablation)
   egnn: {}                        # one EGN layer, HEPN's low level without the hierarchy
   gnn: {}                         # two message-passing layers on raw coordinates
   mlp: {}                         # net_arch [128, 128] with LayerNorm (Table 1's hidden size 128)
