@@ -293,16 +293,23 @@ def test_shipped_configs_are_valid():
     from sb3_hepn.config import default_config, load_config
     from sb3_hepn.models import build_model
 
+    guided = []
     for task in TASKS:
         for algo in ALGOS:
             config = load_config(default_config(task), task, algo)
             model = build_model(config, seed=0)
             assert config.n_timesteps >= 1e5 and type(model.policy) is ALGOS[algo].policy_class
+            if model.expert is not None:  # an expert-guided section: its own recipe; reward_only undoes it
+                assert model.imitation_coef(1.0) > 0 and model.expert.n_agents == config.env_kwargs["n_agents"]
+                guided.append((task, algo))
+                model = build_model(load_config(default_config(task), task, algo, preset="reward_only"), seed=0)
+                assert model.expert is None and model.ent_coef == 0.01 and model.policy.log_std.item() == -0.5
             # Table 1 where a section states nothing else, but four times as many updates (n_steps 50)
             assert (model.n_steps, model.n_epochs, model.batch_size, model.gamma) == (50, 5, None, 0.99)
             assert model.lr_schedule(1.0) == model.critic_lr_schedule(1.0) == 5e-4
             assert load_config(default_config(task), task, algo, preset="table1").algo_kwargs["n_steps"] == 200
             assert model.partition_coef == (0.0 if algo == "hepn-nopart" else 1.0)
+    assert guided == [("resource_collection", "hepn")]
 
 
 def test_bad_arguments_fail_before_any_work(tmp_path, capsys):
