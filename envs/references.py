@@ -179,14 +179,17 @@ class AssignAndGo:
         positions = env.agent_positions
         velocity = _towards(positions, self.spots, env)
         others = np.concatenate([positions, env.obstacle_positions])
-        away = positions[:, None] - others[None]  # (N, N + O, 2)
+        return _into_box(velocity + self._repulsion(env, positions[:, None] - others[None]), env.v_max)
+
+    def _repulsion(self, env: Any, away: np.ndarray) -> np.ndarray:
+        """The push ``(..., 2)`` from the bodies at offsets ``away`` ``(..., bodies, 2)`` (from each
+        body to the agent): full speed at contact, fading to 0 at ``margin`` collision radii, added
+        on top of the (boxed) attraction."""
         distance = np.linalg.norm(away, axis=-1)
         reach = self.margin * env.collision_radius
         near = (distance < reach) & (distance > 1e-9)
-        # repulsion at full speed at contact, fading to 0 at the margin, on top of the (boxed) attraction
         push = np.where(near, (reach - distance) / (reach - env.collision_radius / 2) / np.maximum(distance, 1e-9), 0.0)
-        velocity = velocity + self.push * env.v_max.min() * (push[..., None] * away).sum(1)
-        return _into_box(velocity, env.v_max)
+        return self.push * env.v_max.min() * (push[..., None] * away).sum(-2)
 
 
 class NearestPool(AssignAndGo):
@@ -265,12 +268,7 @@ class ReactiveAssignAndGo(AssignAndGo):
         sees, every pool, and the team size."""
         velocity = _towards(own, self.place(env, own, others, pools, obstacles, n_agents), env)
         away = own - np.concatenate([others, obstacles]).reshape(-1, 2)  # (seen bodies, 2)
-        distance = np.linalg.norm(away, axis=-1)
-        reach = self.margin * env.collision_radius
-        near = (distance < reach) & (distance > 1e-9)
-        push = np.where(near, (reach - distance) / (reach - env.collision_radius / 2) / np.maximum(distance, 1e-9), 0.0)
-        velocity = velocity + self.push * env.v_max.min() * (push[:, None] * away).sum(0)
-        return _into_box(velocity, env.v_max)
+        return _into_box(velocity + self._repulsion(env, away), env.v_max)
 
     def place(self, env: Any, own: np.ndarray, others: np.ndarray, pools: np.ndarray, obstacles: np.ndarray,
               n_agents: int) -> np.ndarray:

@@ -394,7 +394,7 @@ class HEPNPPO(PPO):
                 for start in range(0, n_rows, chunk):
                     weight = min(chunk, n_rows - start) / n_rows
                     losses = mappo_losses(self, batch, slice(start, start + chunk), advantages, clip_range,
-                                          clip_range_vf, team_size, imitation_coef if self.expert else 0.0)
+                                          clip_range_vf, team_size, imitation_coef if self.expert is not None else 0.0)
                     (losses["loss"] * weight).backward()
                     for name, value in losses.items():
                         stats[name] += weight * float(value.item())
