@@ -42,9 +42,10 @@ def _into_box(velocity: np.ndarray, v_max: np.ndarray) -> np.ndarray:
     return velocity / np.maximum(excess, 1.0)
 
 
-def _towards(positions: np.ndarray, targets: np.ndarray, env: Any) -> np.ndarray:
-    """Full speed towards ``targets``, but no farther than reaches them within one step."""
-    return _into_box((targets - positions) / env.dt, env.v_max)
+def _towards(positions: np.ndarray, targets: np.ndarray, env: Any, gain: float | None = None) -> np.ndarray:
+    """Full speed towards ``targets``, but no farther than reaches them within one step; with a
+    ``gain``, the command ``gain * (targets - positions)`` (in the box): a smooth approach."""
+    return _into_box((targets - positions) * (1.0 / env.dt if gain is None else gain), env.v_max)
 
 
 class Centroid:
@@ -126,10 +127,15 @@ class AssignAndGo:
     :param spacing: distance between the spots of one pool, in collision radii
     :param margin: range of the repulsion, in collision radii
     :param push: strength of the repulsion, in units of the top speed at contact
+    :param gain: the approach to the spot, ``gain * offset`` (per second) up to full speed;
+        ``None``: reach it within one step (``1 / dt``)
     """
 
-    def __init__(self, spacing: float = 1.45, margin: float = 1.25, push: float = 1.0) -> None:
-        self.spacing, self.margin, self.push = spacing, margin, push
+    gain: float | None = None  # the class default, for instances pickled before it existed
+
+    def __init__(self, spacing: float = 1.45, margin: float = 1.25, push: float = 1.0,
+                 gain: float | None = None) -> None:
+        self.spacing, self.margin, self.push, self.gain = spacing, margin, push, gain
         self.spots: np.ndarray | None = None
 
     def assign(self, distances: np.ndarray) -> np.ndarray:
@@ -177,7 +183,7 @@ class AssignAndGo:
         if self.spots is None:
             self.reset(env)
         positions = env.agent_positions
-        velocity = _towards(positions, self.spots, env)
+        velocity = _towards(positions, self.spots, env, self.gain)
         others = np.concatenate([positions, env.obstacle_positions])
         return _into_box(velocity + self._repulsion(env, positions[:, None] - others[None]), env.v_max)
 
@@ -266,7 +272,7 @@ class ReactiveAssignAndGo(AssignAndGo):
                 n_agents: int) -> np.ndarray:
         """One agent's ``(2,)`` command from its view: its position, the agents and obstacles it
         sees, every pool, and the team size."""
-        velocity = _towards(own, self.place(env, own, others, pools, obstacles, n_agents), env)
+        velocity = _towards(own, self.place(env, own, others, pools, obstacles, n_agents), env, self.gain)
         away = own - np.concatenate([others, obstacles]).reshape(-1, 2)  # (seen bodies, 2)
         return _into_box(velocity + self._repulsion(env, away), env.v_max)
 

@@ -20,8 +20,12 @@ import numpy as np
 from envs.layout import GraphLayout, ObservationLayout
 from envs.references import ReactiveAssignAndGo
 
-#: each expert's name: (the task it plays, its scripted policy's class)
-EXPERTS: dict[str, tuple[str, type]] = {"reactive_assign_and_go": ("resource_collection", ReactiveAssignAndGo)}
+#: each expert's name: (the task it plays, its scripted policy's class, the policy's arguments);
+#: ``smooth_assign_and_go`` approaches its place at ``3 * offset`` per second instead of within one step
+EXPERTS: dict[str, tuple[str, type, dict[str, Any]]] = {
+    "reactive_assign_and_go": ("resource_collection", ReactiveAssignAndGo, {}),
+    "smooth_assign_and_go": ("resource_collection", ReactiveAssignAndGo, {"gain": 3.0}),
+}
 
 
 @dataclass(frozen=True)
@@ -45,12 +49,12 @@ class ObservationExpert:
     def __init__(self, name: str, env: Any, layout: ObservationLayout) -> None:
         if name not in EXPERTS:
             raise ValueError(f"expert: unknown expert {name!r}; one of {sorted(EXPERTS)}")
-        task, policy = EXPERTS[name]
+        task, policy, arguments = EXPERTS[name]
         if env.metadata.get("name") != f"{task}_v0":
             raise ValueError(f"expert {name!r} plays {task}, not {env.metadata.get('name')}")
         if not np.isinf(getattr(env, "pool_visual_range", np.inf)):
             raise ValueError(f"expert {name!r} plans from every pool: it needs pool_visual_range=inf")
-        self.name, self.policy, self.n_agents = name, policy(), int(env.n_agents)
+        self.name, self.policy, self.n_agents = name, policy(**arguments), int(env.n_agents)
         self.constants = TaskConstants(float(env.collision_radius), float(env.pool_radius), float(env.dt),
                                        np.asarray(env.v_max, dtype=np.float64).copy())
         self.actor_layout: GraphLayout = layout.actor

@@ -40,6 +40,30 @@ def test_rollout_stores_the_experts_commands_at_each_observed_row(algo: str) -> 
     assert len(np.unique(labels.round(5), axis=0)) > len(labels) // 2  # one command per row, not a constant
 
 
+def test_each_expert_labels_rows_with_its_scripted_policys_commands_on_the_state(rng) -> None:
+    """Every registered expert labels an env's observation rows with the commands its scripted policy
+    (with the registered arguments) gives from the true state, on random states with the agents near
+    the pools; there the two approaches (one-step and smooth) label differently, so the arguments
+    take effect."""
+    from envs import make_parallel_env
+    from envs.layout import ObservationLayout
+
+    differ = 0
+    for _ in range(15):
+        n = int(rng.integers(2, 7))
+        env = make_parallel_env(TASK, n_agents=n, n_obstacles=int(rng.integers(0, 4)))
+        env.reset(seed=int(rng.integers(10_000)))
+        near_pools = env.pool_positions[rng.integers(env.n_pools, size=n)] + rng.uniform(-0.3, 0.3, (n, 2))
+        env.reset(seed=0, options={"agent_positions": near_pools, "pool_positions": env.pool_positions,
+                                   "obstacle_positions": env.obstacle_positions})
+        labels = {}
+        for name, (task, policy, arguments) in EXPERTS.items():
+            labels[name] = ObservationExpert(name, env, ObservationLayout(env.observation_layout))(env.observation_rows)
+            np.testing.assert_allclose(labels[name], policy(**arguments).act(env), atol=1e-4)
+        differ += not np.allclose(labels["reactive_assign_and_go"], labels["smooth_assign_and_go"], atol=1e-3)
+    assert differ >= 10
+
+
 def test_imitation_term_is_the_squared_distance_to_the_expert_and_pulls_the_means_to_it() -> None:
     model = _model(learning_rate=1e-3, ent_coef=0.0)
     collect(model)

@@ -185,6 +185,32 @@ def test_reactive_assign_and_go_plans_the_same_from_observations(rng) -> None:
                                                   env.observation_layout, 4)
 
 
+def test_a_gain_approaches_the_place_smoothly_and_none_reaches_it_in_one_step(rng) -> None:
+    """A lone agent heads for its pool's centre: with a ``gain`` the offset never grows or turns, and
+    once the command fits the box it shrinks by exactly ``1 - gain * dt`` per step; without one, the
+    agent lands on the place in the first step the box allows, from random starts and gains."""
+    for _ in range(20):
+        gain = float(rng.uniform(1.0, 8.0))
+        for policy in (ReactiveAssignAndGo(gain=gain), ReactiveAssignAndGo()):
+            env = make_parallel_env("resource_collection", n_agents=1, n_pools=1, n_obstacles=0)
+            env.reset(seed=0, options={"agent_positions": rng.uniform(-1.5, 1.5, (1, 2)),
+                                       "pool_positions": rng.uniform(-0.5, 0.5, (1, 2))})
+            offsets = []
+            for _ in range(40):
+                offsets.append(env.pool_positions[0] - env.agent_positions[0])
+                env.step({env.agents[0]: policy.act(env)[0]})
+            offsets = np.array(offsets)
+            norms = np.linalg.norm(offsets, axis=1)
+            fits = (np.abs(offsets) * (gain if policy.gain else 1 / env.dt) <= env.v_max).all(axis=1)[:-1]
+            assert fits.any() and (np.diff(norms) <= 1e-12).all()
+            if policy.gain:
+                assert ((offsets[1:] * offsets[:-1]).sum(1) >= 0).all()  # no overshoot
+                np.testing.assert_allclose(offsets[1:][fits], (1 - gain * env.dt) * offsets[:-1][fits], atol=1e-9)
+            else:
+                first = int(np.argmax(fits))
+                assert norms[first + 1] < 1e-9
+
+
 def test_reactive_assign_and_go_fills_each_pool_to_its_places(rng) -> None:
     """With the whole team in sight, every agent's plan is the same matching: distinct places, at most
     ``ceil(N / pools)`` per pool, of minimum total distance among the places' assignments."""
@@ -207,14 +233,17 @@ def test_reactive_assign_and_go_fills_each_pool_to_its_places(rng) -> None:
 
 def test_reactive_assign_and_go_agrees_without_seeing_everyone_at_the_start() -> None:
     """At the default visual range 1.0 the plans made at the start disagree (``LocalAssignAndGo``
-    is far below the reference), but replanning as the agents gather recovers the reference's return."""
+    is far below the reference), but replanning as the agents gather recovers the reference's return,
+    with the one-step approach and with the smooth one (``gain`` 3, the ``smooth_assign_and_go`` expert)."""
     seeds = range(700, 710)
     for n in (4, 8):
         env = make_parallel_env("resource_collection", n_agents=n)
         reference, random = yardstick("resource_collection", dict(n_agents=n), list(seeds))
         scores = {cls: normalised_score(np.mean([run_episode(env, cls(), s) for s in seeds]), reference, random)
                   for cls in (LocalAssignAndGo, ReactiveAssignAndGo)}
-        assert scores[LocalAssignAndGo] < 0.8 and scores[ReactiveAssignAndGo] > 0.95
+        smooth = normalised_score(np.mean([run_episode(env, ReactiveAssignAndGo(gain=3.0), s) for s in seeds]),
+                                  reference, random)
+        assert scores[LocalAssignAndGo] < 0.8 and scores[ReactiveAssignAndGo] > 0.95 and smooth > 0.95
 
 
 def test_nearest_pool_ignores_the_others_and_pays_for_it_in_balance(rng) -> None:

@@ -17,11 +17,12 @@ resource_collection_v0:
   # HEPNPolicy (hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters), guided by a scripted expert:
   # from the team reward alone it stays at about half the reference's score (README, "Defaults").
   # The imitation term pulls the mean command towards the decentralised ReactiveAssignAndGo's at the
-  # rollout's own observations (docs/method.md, "Expert guidance"); the low noise keeps the rollout
-  # near the deterministic policy's own states. `--preset reward_only` trains from the reward alone.
+  # rollout's own observations (docs/method.md, "Expert guidance"), in its smooth form (it closes in
+  # on its place at 3 x the offset per second, not within one step: a function a network can fit);
+  # the low noise keeps the rollout near the deterministic policy's own states. `--preset reward_only` trains from the reward alone.
   hepn:
     n_timesteps: !!float 4e5      # about 3 min 45 s on this project's 2-core machine
-    expert: reactive_assign_and_go
+    expert: smooth_assign_and_go
     imitation_coef: 10.0
     learning_rate: lin_1e-3       # the actor's (Table 1: lin_5e-4)
     max_grad_norm: 1.0            # the actor's gradient clipping (HARL: 10)
