@@ -57,7 +57,7 @@ def test_each_expert_labels_rows_with_its_scripted_policys_commands_on_the_state
         env.reset(seed=0, options={"agent_positions": near_pools, "pool_positions": env.pool_positions,
                                    "obstacle_positions": env.obstacle_positions})
         labels = {}
-        for name, (task, policy, arguments) in EXPERTS.items():
+        for name, (_, policy, arguments) in EXPERTS.items():
             labels[name] = ObservationExpert(name, env, ObservationLayout(env.observation_layout))(env.observation_rows)
             np.testing.assert_allclose(labels[name], policy(**arguments).act(env), atol=1e-4)
         differ += not np.allclose(labels["reactive_assign_and_go"], labels["smooth_assign_and_go"], atol=1e-3)
