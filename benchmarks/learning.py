@@ -134,7 +134,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
 
     from sb3_hepn.config import default_config, load_config
     from sb3_hepn.evaluate import evaluate
-    from sb3_hepn.models import build_model
+    from sb3_hepn.models import build_model, with_policy_of
 
     torch.set_num_threads(cell.get("threads", 1))
     task, method, seed = cell["task"], cell["method"], cell["seed"]
@@ -174,8 +174,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
         if cell.get("smoke"):
             shrink(other)
             other.env_kwargs = bigger
-        transferred = build_model(other, seed)
-        transferred.policy.load_state_dict(model.policy.state_dict())  # graph weights do not depend on N
+        transferred = with_policy_of(model, other, seed)  # graph weights do not depend on N
         result["transfer"] = evaluate(transferred, task, bigger, episodes=n_eval, seed=30_000 + seed)
     return result
 

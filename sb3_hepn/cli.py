@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -85,6 +86,9 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", help="JSON output (default: eval.json beside the model)")
     ev.add_argument("--seed", type=int, default=10_000,
                     help="episode k starts from reset(seed=SEED + k) (default: 10000)")
+    ev.add_argument("--env-kwargs", nargs="+", default=[], metavar="KEY:VALUE",
+                    help="env arguments over the run's (n_agents:8, spawn_angle:3.14159): a graph policy's weights "
+                         "act on any team size; the default output is then eval_<key><value>...json")
 
     ex = sub.add_parser("export", help="export the actor to ONNX")
     ex.add_argument("--model", required=True, help="a model.zip of a run (rebuilt from its config.yml, tensors only)")
@@ -121,8 +125,9 @@ def cmd_train(args) -> None:
 def cmd_eval(args) -> None:
     import torch
 
+    from sb3_hepn.config import parse_overrides
     from sb3_hepn.evaluate import evaluate, write_json
-    from sb3_hepn.models import load_model
+    from sb3_hepn.models import load_model, with_env_kwargs
 
     torch.set_num_threads(1)  # batches of N rows: extra threads only add synchronisation
     model_path = Path(args.model)
@@ -132,11 +137,16 @@ def cmd_eval(args) -> None:
     _check_count(args.seed, "--seed", MAX_SEED - args.episodes, low=0)
     _check_output_file(args.gif, "--gif")
     _check_output_file(args.out, "--out")
+    changes = parse_overrides(args.env_kwargs, "--env-kwargs")
     model, run = load_model(model_path, safe=args.safe)
-    summary = evaluate(model, run["task"], run.get("env_kwargs"), episodes=args.episodes,
+    env_kwargs = run.get("env_kwargs")
+    if changes:  # the same weights on another team size or start region (zero-shot transfer)
+        model, env_kwargs = with_env_kwargs(model, run, changes, model_path.parent)
+    summary = evaluate(model, run["task"], env_kwargs, episodes=args.episodes,
                        deterministic=not args.stochastic, seed=args.seed, gif=args.gif)
-    summary.update(model=str(model_path), algo=run["algo"], safe=args.safe)
-    out = Path(args.out) if args.out else model_path.parent / "eval.json"
+    summary.update(model=str(model_path), algo=run["algo"], safe=args.safe, env_kwargs=env_kwargs)
+    default_name = "eval" + "".join(f"_{key}{value}" for key, value in sorted(changes.items())) + ".json"
+    out = Path(args.out) if args.out else model_path.parent / re.sub(r"[^A-Za-z0-9_.-]", "-", default_name)
     write_json(summary, out)
     for key, value in summary.items():
         print(f"{key:>32}: {value}")

@@ -19,7 +19,7 @@ import torch as th
 from stable_baselines3.common.save_util import recursive_getattr
 
 from sb3_hepn.algos import ALGOS
-from sb3_hepn.config import ConfigError, RunConfig, env_id, read_run_config, validate_section
+from sb3_hepn.config import ConfigError, RunConfig, env_id, read_run_config, validate_env_kwargs, validate_section
 from sb3_hepn.experts import make_expert
 from sb3_hepn.run_files import MANIFEST, checkpoints, config_errors, read_manifest, sha256
 from sb3_hepn.vec_env import make_vec_env
@@ -66,12 +66,58 @@ def load_model(model_path: str | Path, safe: bool = False, device: str = "cpu") 
     if not safe:
         return load_trusted_zip(model_path, ALGOS[algo].algorithm, device=device), run
     with config_errors(where, "cannot build the model it describes"):
-        section = (run.get("config") or {}).get(env_id(task), {}).get(algo)
-        if not isinstance(section, dict):
-            raise ConfigError(f"{where}: config: no section {env_id(task)}.{algo}")
-        model = build_model(validate_section(section, task, algo, str(where)), seed=int(run.get("seed", 0)))
+        model = build_model(validate_section(_run_section(run, where), task, algo, str(where)),
+                            seed=int(run.get("seed", 0)))
     set_parameters_safely(model, model_path, device=device)
     return model, run
+
+
+def _run_section(run: dict[str, Any], where: Path) -> dict[str, Any]:
+    """The method section a run config holds (its ``config``: the section it trained with)."""
+    task, algo = run["task"], run.get("algo")
+    section = (run.get("config") or {}).get(env_id(task), {}).get(algo)
+    if not isinstance(section, dict):
+        raise ConfigError(f"{where}: config: no section {env_id(task)}.{algo}")
+    return section
+
+
+def with_policy_of(model: Any, config: RunConfig, seed: int) -> Any:
+    """A model built for ``config`` that holds ``model``'s policy weights.
+
+    A graph policy's weights do not depend on the team size, so a model trained on N agents acts
+    on another N this way unchanged (zero-shot transfer); a policy whose input grows with N (MLP,
+    ESP, GCS) has no weights for another N and is refused.
+
+    :raises ConfigError: the observation size changes and the method is not a graph method
+    """
+    other = build_model(config, seed)
+    shapes = model.observation_space.shape, other.observation_space.shape
+    if shapes[0] != shapes[1] and not ALGOS[config.algo].is_graph:
+        raise ConfigError(f"{config.algo} reads a fixed-size observation ({shapes[0][0]} values) and the new env "
+                          f"gives {shapes[1][0]}: only the graph methods "
+                          f"({', '.join(a for a, spec in ALGOS.items() if spec.is_graph)}) act on another team size")
+    other.policy.load_state_dict(model.policy.state_dict())
+    return other
+
+
+def with_env_kwargs(model: Any, run: dict[str, Any], env_kwargs: dict[str, Any], run_dir: Path) -> tuple[Any, dict]:
+    """The run's model on its task with ``env_kwargs`` over the run's own (another team size, visual
+    range or start region: ``sb3_hepn eval --env-kwargs``), by :func:`with_policy_of`.
+
+    :param model: the run's loaded model
+    :param run: its run config
+    :param env_kwargs: the env arguments that change (validated like a config's, named ``--env-kwargs``)
+    :param run_dir: the run directory, for messages
+    :return: ``(model, the env arguments it now plays with)``
+    :raises ConfigError: an unknown or out-of-range argument, or a non-graph method on another team size
+    """
+    task, algo = run["task"], run["algo"]
+    where = run_dir / "config.yml"
+    section = _run_section(run, where)
+    merged = {**(section.get("env_kwargs") or {}), **env_kwargs}
+    validate_env_kwargs(task, merged, "--env-kwargs")
+    config = validate_section({**section, "env_kwargs": merged}, task, algo, f"{where} with --env-kwargs")
+    return with_policy_of(model, config, int(run.get("seed", 0))), config.env_kwargs
 
 
 # ---------------------------------------------------------------------- model zips

@@ -364,3 +364,40 @@ def test_table1_preset_sets_the_supplements_trainer_settings(tmp_path):
     assert overridden.algo_kwargs["n_steps"] == 50  # the command line wins over the preset
     with pytest.raises(Exception, match="unknown preset"):
         load_config(_config(tmp_path), "rendezvous", "hepn", preset="fast")
+
+
+def test_eval_on_another_team_size_with_the_same_weights(tmp_path, capsys):
+    """``eval --env-kwargs`` plays the run's weights on another env: unchanged arguments give the plain
+    evaluation exactly (the weights move over whole), a graph policy acts on another team size, a
+    fixed-size MLP is refused there but plays another visual range, and seeded bad arguments are
+    one-line errors that name them."""
+    runs = str(tmp_path / "runs")
+    for algo, changes in (("hepn", {}), ("mlp", {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [16]}})):
+        config = _config(tmp_path, algo=algo, **changes)
+        assert main(["train", "--task", "rendezvous", "--algo", algo, "--config", str(config), "--runs", runs,
+                     "--no-progress"]) == 0
+    hepn, mlp = (tmp_path / "runs" / "rendezvous" / f"{algo}_seed0" / "model.zip" for algo in ("hepn", "mlp"))
+    assert main(["eval", "--model", str(hepn), "--episodes", "3"]) == 0
+    plain = json.loads((hepn.parent / "eval.json").read_text())
+    for safe in ([], ["--safe"]):
+        assert main(["eval", "--model", str(hepn), "--episodes", "3", "--env-kwargs", "n_agents:3", *safe]) == 0
+        same = json.loads((hepn.parent / "eval_n_agents3.json").read_text())
+        assert same["team_return_mean"] == plain["team_return_mean"] and same["env_kwargs"]["n_agents"] == 3
+    assert main(["eval", "--model", str(hepn), "--episodes", "3", "--env-kwargs", "n_agents:6", "visual_range:2"]) == 0
+    bigger = json.loads((hepn.parent / "eval_n_agents6_visual_range2.json").read_text())
+    assert bigger["env_kwargs"] == {"n_agents": 6, "max_cycles": 32, "visual_range": 2}
+    assert bigger["team_return_mean"] != plain["team_return_mean"] and "normalised_score" in bigger
+    capsys.readouterr()
+    assert main(["eval", "--model", str(mlp), "--episodes", "2", "--env-kwargs", "n_agents:6"]) == 2
+    assert "graph methods" in capsys.readouterr().err
+    assert main(["eval", "--model", str(mlp), "--episodes", "2", "--env-kwargs", "visual_range:2.5"]) == 0
+
+    rng = np.random.default_rng(7)
+    bad = [("n_agents", ["0", "-3", "2.5", "x", "[1, 2]", str(10**7)]), ("visual_range", ["-1", "0", "x", "nan"]),
+           ("max_cycles", ["0", "-5", "1.5"]), ("render_mode", ["human"]), ("no_such_key", ["1"])]
+    for _ in range(25):
+        key, values = bad[rng.integers(len(bad))]
+        value = values[rng.integers(len(values))]
+        assert main(["eval", "--model", str(hepn), "--episodes", "2", "--env-kwargs", f"{key}:{value}"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and key in err and "Traceback" not in err, (key, value, err)
