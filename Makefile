@@ -41,6 +41,7 @@ eval: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.learning --grid benchmarks/grid.yml --out results/grid $(BENCH_ARGS)
+	$(PY) -m benchmarks.learning --grid benchmarks/grid_guided.yml --out results/grid_guided $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

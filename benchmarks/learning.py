@@ -2,8 +2,9 @@
 
 Each grid cell trains one method on one task with one seed (the method's section of
 ``zoo_configs/<task>.yml`` under the ``reward_only`` preset, so that every method learns from the
-team reward alone, with the budget, team size and visual range given here), then evaluates it
-deterministically:
+team reward alone, with the budget, team size and visual range given here; a spec's
+``hyperparams`` may add settings to every method of a task, as ``benchmarks/grid_guided.yml`` adds
+the scripted teacher), then evaluates it deterministically:
 
 - ``in_dist``: on the start distribution it was trained on;
 - ``mirrored``: with ``--half-plane``, training starts every team in the half-plane at angle 0
@@ -54,22 +55,29 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
     """The cells of a grid spec (``benchmarks/grid.yml``: ``defaults`` and one entry per task).
 
     :param spec: the spec, as ``yaml.safe_load`` reads it; a task's entry may override any default,
-        and its ``steps`` is one budget or one per team size (``{4: 500000, 8: 1000000}``)
+        its ``steps`` is one budget or one per team size (``{4: 500000, 8: 1000000}``), and its
+        ``hyperparams`` are config keys over the ``reward_only`` preset for every method (validated
+        like ``--hyperparams``; a cell records them, so changing them reruns the cells)
     :param smoke: tiny networks and rollouts in every cell
     :return: one cell per (task, N, method, seed), in that order
     :raises ValueError: an unknown task, method or key, or a missing budget (for some N)
     """
-    known = {"n_agents", "methods", "seeds", "half_plane", "transfer_factor", "eval_episodes", "steps", "visual_range"}
+    known = {"n_agents", "methods", "seeds", "half_plane", "transfer_factor", "eval_episodes", "steps", "visual_range",
+             "hyperparams"}
     defaults = spec.get("defaults", {})
     cells = []
     for task, entry in spec.get("tasks", {}).items():
         settings = {**defaults, **(entry or {})}
         unknown = sorted(set(settings) - known)
-        if task not in TASKS or unknown or "steps" not in settings:
-            raise ValueError(f"grid spec, task {task!r}: unknown task, unknown keys {unknown} or no 'steps'")
+        missing = [key for key in ("steps", "methods", "n_agents", "seeds") if key not in settings]
+        if task not in TASKS or unknown or missing:
+            raise ValueError(f"grid spec, task {task!r}: unknown task, unknown keys {unknown} or missing {missing}")
         bad = sorted(set(settings["methods"]) - set(METHODS))
         if bad:
             raise ValueError(f"grid spec, task {task!r}: unknown methods {bad}; expected some of {list(METHODS)}")
+        hyperparams = settings.get("hyperparams") or {}
+        if not isinstance(hyperparams, dict):
+            raise ValueError(f"grid spec, task {task!r}: 'hyperparams' must be a mapping of config keys")
         seeds, budget = settings["seeds"], settings["steps"]
         missing = sorted(set(settings["n_agents"]) - set(budget)) if isinstance(budget, dict) else []
         if missing:
@@ -82,7 +90,8 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
                                       n_agents=int(n), visual_range=float(settings.get("visual_range", 1.0)),
                                       half_plane=bool(settings.get("half_plane", False)),
                                       transfer_agents=int(settings.get("transfer_factor", 2)) * int(n),
-                                      eval_episodes=int(settings.get("eval_episodes", 10)), smoke=smoke))
+                                      eval_episodes=int(settings.get("eval_episodes", 10)), smoke=smoke,
+                                      **({"hyperparams": hyperparams} if hyperparams else {})))
     return cells
 
 
@@ -138,7 +147,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
 
     torch.set_num_threads(cell.get("threads", 1))
     task, method, seed = cell["task"], cell["method"], cell["seed"]
-    config = load_config(default_config(task), task, method, preset=GRID_PRESET)
+    config = load_config(default_config(task), task, method, cell.get("hyperparams"), preset=GRID_PRESET)
     config.n_timesteps = cell["steps"]
     config.env_kwargs.update(n_agents=cell["n_agents"], visual_range=cell["visual_range"])
     if cell["half_plane"]:
@@ -169,7 +178,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
         result["mirrored"] = evaluate(model, task, mirrored, episodes=n_eval, seed=20_000 + seed)
     if ALGOS[method].is_graph and cell["transfer_agents"]:
         bigger = dict(config.env_kwargs, n_agents=cell["transfer_agents"])
-        other = load_config(default_config(task), task, method, preset=GRID_PRESET)
+        other = load_config(default_config(task), task, method, cell.get("hyperparams"), preset=GRID_PRESET)
         other.env_kwargs = bigger
         if cell.get("smoke"):
             shrink(other)

@@ -86,7 +86,7 @@ def test_grid_spec_expands_per_task_and_method():
     with pytest.raises(ValueError, match=r"no budget for N = \[6\]"):
         learning.grid_cells(yaml.safe_load(SPEC.replace("steps: 192", "steps: {3: 192}")
                                            .replace("n_agents: [3]", "n_agents: [3, 6]")))
-    for bad in ("tasks: {chess: {steps: 1}}", "tasks: {pursuit: {visual_range: 1.0}}",
+    for bad in ("tasks: {chess: {steps: 1}}", "tasks: {pursuit: {visual_range: 1.0}}", "tasks: {pursuit: {steps: 1}}",
                 "tasks: {pursuit: {steps: 1, methods: [ppo]}}", "tasks: {pursuit: {steps: 1, colour: red}}"):
         with pytest.raises(ValueError, match="grid spec"):
             learning.grid_cells(yaml.safe_load(bad))
@@ -134,3 +134,43 @@ def test_cells_record_the_code_version_of_the_grid_start(tmp_path, monkeypatch):
     learning.run_grid(_cells(["mlp"], seeds=(0, 1)), tmp_path, backend="local", workers=1, retries=0)
     versions = {json.loads(p.read_text())["code_version"] for p in (tmp_path / "cells").glob("*.json")}
     assert versions == {"version0"}
+
+
+def test_a_guided_grid_teaches_every_method_and_keeps_each_ones_partition_loss(tmp_path):
+    """The guided spec's ``hyperparams`` reach every cell of its task (and its transfer), over the
+    reward-only preset: the teacher is in each trained config, HEPN
+    keeps its partition loss and the ablation stays without; the reward-only grid's cells carry no
+    such key, so its finished cells stay finished; a spec whose ``hyperparams`` is not a mapping is
+    refused."""
+    import yaml
+
+    guided = learning.grid_cells(yaml.safe_load((learning.ROOT / "benchmarks" / "grid_guided.yml").read_text()))
+    assert {c["task"] for c in guided} == {"resource_collection"} and len(guided) == 2 * (5 + 5 + 5 * 3)
+    assert all(c["hyperparams"]["expert"] == "smooth_assign_and_go" for c in guided)
+    plain = learning.grid_cells(yaml.safe_load((learning.ROOT / "benchmarks" / "grid.yml").read_text()))
+    assert not any("hyperparams" in c for c in plain)
+    with pytest.raises(ValueError, match="hyperparams"):
+        learning.grid_cells(yaml.safe_load(SPEC.replace("visual_range: 1.0}", "hyperparams: [expert]}")))
+
+    teacher = {"expert": "smooth_assign_and_go", "imitation_coef": 5.0, "ent_coef": 0.0}
+    cells = [dict(c, hyperparams=teacher) for c in _cells(["hepn", "hepn-nopart"], tasks=("resource_collection",))]
+    learning.run_grid(cells, tmp_path, backend="local", workers=1, retries=0)
+    for method, partition in (("hepn", 1.0), ("hepn-nopart", 0.0)):
+        result = json.loads((tmp_path / "cells" / f"resource_collection__N3__{method}__seed0.json").read_text())
+        section = result["config"]["resource_collection_v0"][method]
+        assert section["expert"] == "smooth_assign_and_go" and section["imitation_coef"] == 5.0
+        fixed = learning.ALGOS[method].fixed  # hepn-nopart fixes its partition_coef
+        assert section.get("partition_coef", fixed.get("partition_coef")) == partition
+        assert result["hyperparams"] == teacher
+        assert {"normalised_score", "collisions_mean"} <= set(result["transfer"])
+    assert "2 cells done, 0 to run" in _rerun_output(cells, tmp_path)
+
+
+def _rerun_output(cells, out):
+    import contextlib
+    import io
+
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        learning.run_grid(cells, out, backend="local", workers=1, retries=0)
+    return buffer.getvalue()
