@@ -136,7 +136,7 @@ def test_cells_record_the_code_version_of_the_grid_start(tmp_path, monkeypatch):
     assert versions == {"version0"}
 
 
-def test_a_guided_grid_teaches_every_method_and_keeps_each_ones_partition_loss(tmp_path):
+def test_a_guided_grid_teaches_every_method_and_keeps_each_ones_partition_loss(tmp_path, capsys):
     """The guided spec's ``hyperparams`` reach every cell of its task (and its transfer), over the
     reward-only preset: the teacher is in each trained config, HEPN
     keeps its partition loss and the ablation stays without; the reward-only grid's cells carry no
@@ -163,14 +163,6 @@ def test_a_guided_grid_teaches_every_method_and_keeps_each_ones_partition_loss(t
         assert section.get("partition_coef", fixed.get("partition_coef")) == partition
         assert result["hyperparams"] == teacher
         assert {"normalised_score", "collisions_mean"} <= set(result["transfer"])
-    assert "2 cells done, 0 to run" in _rerun_output(cells, tmp_path)
-
-
-def _rerun_output(cells, out):
-    import contextlib
-    import io
-
-    buffer = io.StringIO()
-    with contextlib.redirect_stdout(buffer):
-        learning.run_grid(cells, out, backend="local", workers=1, retries=0)
-    return buffer.getvalue()
+    capsys.readouterr()
+    learning.run_grid(cells, tmp_path, backend="local", workers=1, retries=0)
+    assert "2 cells done, 0 to run" in capsys.readouterr().out
