@@ -61,13 +61,21 @@ class FusedEdges(torch.autograd.Function):
 
 
 def fused_layer_forward(ext: Any, layer: EGNLayer, X: Tensor, H: Tensor, A: Tensor,
-                        mask: Tensor) -> tuple[Tensor, Tensor]:
-    """:meth:`EGNLayer.forward` with its edge block in the kernel (same inputs, same outputs)."""
+                        mask: Tensor, free: bool = False) -> tuple[Tensor, Tensor]:
+    """:meth:`EGNLayer.forward` with its edge block in the kernel (same inputs, same outputs).
+
+    :param free: skip the edge block (zero updates: wrong outputs), which bounds what any edge
+        kernel could save; everything around it runs as usual
+    """
     _check_layer(layer, X)
     w = edge_weights(A, mask)
-    xupd, m_agg = FusedEdges.apply(ext, layer.eps, layer.w_i(H), layer.w_j(H), X, w, layer.w_e.weight,
-                                   layer.phi_e[1].weight, layer.phi_e[1].bias, layer.phi_x[0].weight,
-                                   layer.phi_x[0].bias, layer.phi_x[2].weight)
+    a, b = layer.w_i(H), layer.w_j(H)
+    if free:
+        xupd, m_agg = torch.zeros_like(X), 0.0 * (a + b)
+    else:
+        xupd, m_agg = FusedEdges.apply(ext, layer.eps, a, b, X, w, layer.w_e.weight, layer.phi_e[1].weight,
+                                       layer.phi_e[1].bias, layer.phi_x[0].weight, layer.phi_x[0].bias,
+                                       layer.phi_x[2].weight)
     H = torch.where(mask[..., None], H + layer.phi_h(torch.cat([H, m_agg], -1)), H)
     return X + xupd, H
 
@@ -80,14 +88,15 @@ def _check_layer(layer: EGNLayer, X: Tensor) -> None:
 
 
 @contextlib.contextmanager
-def fused_egn_layers(ext: Any) -> Iterator[None]:
-    """Within the block every :class:`EGNLayer` runs its edge block in the kernel while gradients
-    are enabled (training); rollouts and traced inference keep the eager layer."""
+def fused_egn_layers(ext: Any, free: bool = False) -> Iterator[None]:
+    """Within the block every :class:`EGNLayer` runs its edge block in the kernel (or skips it, if
+    ``free``) while gradients are enabled (training); rollouts and traced inference keep the eager
+    layer."""
     eager = EGNLayer.forward
 
     def forward(self: EGNLayer, X: Tensor, H: Tensor, A: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         if torch.is_grad_enabled() and not torch.jit.is_tracing():
-            return fused_layer_forward(ext, self, X, H, A, mask)
+            return fused_layer_forward(ext, self, X, H, A, mask, free)
         return eager(self, X, H, A, mask)
 
     EGNLayer.forward = forward  # type: ignore[method-assign]
@@ -162,14 +171,22 @@ def time_layer(ext: Any, n_nodes: int, rows: int = 2048, reps: int = 10) -> dict
     return {"eager_ms": _min_ms(step(layer), reps), "fused_ms": _min_ms(fused, reps)}
 
 
-def time_update(ext: Any, n_agents: int, fused: bool, updates: int = 2) -> dict[str, float]:
+#: how an update runs its EGN layers' edge blocks in training
+EDGE_BLOCKS = ("eager", "fused", "free")
+
+
+def time_update(ext: Any, n_agents: int, edges: str, updates: int = 2) -> dict[str, float]:
     """Seconds per HEPN-PPO update (the throughput benchmark's Rendezvous cell: 4 copies, ``n_steps``
-    200, one full batch, 5 epochs, chunks of 2048 rows), after a warm-up update."""
+    200, one full batch, 5 epochs, chunks of 2048 rows), after a warm-up update.
+
+    :param edges: one of :data:`EDGE_BLOCKS`: PyTorch, the kernel, or no edge block at all in
+        training (an upper bound on what any edge kernel could save; the policy learns nothing sensible)
+    """
     from sb3_hepn import HEPNPPO, make_vec_env
 
     venv = make_vec_env("rendezvous", 4, dict(n_agents=n_agents), seed=0)
     rows = 200 * venv.num_envs
-    with fused_egn_layers(ext) if fused else contextlib.nullcontext():
+    with contextlib.nullcontext() if edges == "eager" else fused_egn_layers(ext, free=edges == "free"):
         model = HEPNPPO("HEPNPolicy", venv, n_steps=200, gradient_chunk_size=2048, seed=0,
                         policy_kwargs=dict(layout=venv.layout))
         model.learn(rows)
@@ -190,8 +207,8 @@ def main() -> None:
     records: list[dict[str, Any]] = [{"what": "check", "max_rel_diff": check(ext), "compile_s": compile_s}]
     for n in args.agents:
         records.append({"what": "layer", "n_nodes": n, "rows": 2048, **time_layer(ext, n)})
-        for fused in (False, True, False, True):  # alternated, so drift hits both alike
-            records.append({"what": "update", "n_agents": n, "fused": fused, **time_update(ext, n, fused)})
+        for edges in 2 * EDGE_BLOCKS:  # alternated, so drift hits all alike
+            records.append({"what": "update", "n_agents": n, "edges": edges, **time_update(ext, n, edges)})
     for record in records:
         record["threads"] = args.threads
         print(json.dumps(record))
