@@ -18,6 +18,7 @@ import contextlib
 import functools
 import json
 import os
+import sysconfig
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -33,12 +34,21 @@ KERNEL_SHAPE = (16, 16, 2, 2)
 
 
 def build() -> tuple[Any, float]:
-    """Compile (or load from torch's extension cache) the kernel; returns it and the seconds taken."""
+    """Compile (or load from torch's extension cache) the kernel; returns it and the seconds taken.
+
+    torch looks for ``ninja`` on ``PATH``; the interpreter's own scripts folder (where ``pip install
+    ninja`` puts it) is searched too, so a virtual environment need not be activated.
+    """
     from torch.utils.cpp_extension import load
 
     start = time.perf_counter()
-    ext = load("sb3_hepn_fused_edges", [SOURCE], extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffast-math"],
-               extra_ldflags=["-fopenmp"])
+    path = os.environ.get("PATH", "")
+    os.environ["PATH"] = os.pathsep.join(p for p in (path, sysconfig.get_path("scripts")) if p)
+    try:
+        ext = load("sb3_hepn_fused_edges", [SOURCE], extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffast-math"],
+                   extra_ldflags=["-fopenmp"])
+    finally:
+        os.environ["PATH"] = path
     return ext, time.perf_counter() - start
 
 
