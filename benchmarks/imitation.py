@@ -111,10 +111,10 @@ def imitate(task: str, algo: str, seed: int, overrides: dict[str, Any], iteratio
     import torch as th
 
     from envs import make_parallel_env
-    from sb3_hepn.config import default_config, load_config
-    from sb3_hepn.evaluate import evaluate
-    from sb3_hepn.models import build_model
-    from sb3_hepn.wrappers import CentralisedCriticWrapper
+    from sb3_hepn.common.evaluation import evaluate
+    from sb3_hepn.common.wrappers import CentralisedCriticWrapper
+    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.models import build_model
 
     if task not in EXPERTS:
         raise ValueError(f"--task: no decentralised scripted policy to imitate on {task!r}; one of {list(EXPERTS)}")

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from envs import TASKS
-from sb3_hepn.algos import ALGOS
+from sb3_hepn.run.algos import ALGOS
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = tuple(ALGOS)
@@ -141,9 +141,9 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_hepn.config import default_config, load_config
-    from sb3_hepn.evaluate import evaluate
-    from sb3_hepn.models import build_model, with_policy_of
+    from sb3_hepn.common.evaluation import evaluate
+    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.models import build_model, with_policy_of
 
     torch.set_num_threads(cell.get("threads", 1))
     task, method, seed = cell["task"], cell["method"], cell["seed"]

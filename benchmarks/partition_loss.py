@@ -119,8 +119,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     import torch
 
-    from sb3_hepn.config import default_config, load_config
-    from sb3_hepn.models import build_model
+    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.models import build_model
 
     torch.set_num_threads(1)
     config = load_config(default_config(args.task), args.task, "hepn", {"env_kwargs": {"n_agents": args.agents}})

@@ -29,9 +29,9 @@ def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: di
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_hepn.config import default_config, load_config
-    from sb3_hepn.evaluate import evaluate
-    from sb3_hepn.models import build_model
+    from sb3_hepn.common.evaluation import evaluate
+    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.models import build_model
 
     torch.set_num_threads(1)
     config = load_config(default_config(task), task, algo, overrides)
@@ -72,7 +72,7 @@ def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: di
 
 def cli_overrides(hyperparams: list[str], env_kwargs: list[str]) -> dict[str, Any]:
     """The config overrides of ``--hyperparams`` and ``--env-kwargs`` (``KEY:VALUE`` pairs)."""
-    from sb3_hepn.config import parse_overrides
+    from sb3_hepn.run.config import parse_overrides
 
     overrides = parse_overrides(hyperparams, "--hyperparams")
     env = parse_overrides(env_kwargs, "--env-kwargs")

@@ -18,7 +18,7 @@ import sys
 import time
 from typing import Any, NamedTuple
 
-from sb3_hepn.algos import ALGOS
+from sb3_hepn.run.algos import ALGOS
 
 
 class Variant(NamedTuple):

@@ -17,7 +17,7 @@ import numpy as np
 
 import envs
 from sb3_hepn import HEPNPPO, Controller, make_vec_env
-from sb3_hepn.onnx_export import check_onnx, export_actor_onnx
+from sb3_hepn.deploy.onnx_export import check_onnx, export_actor_onnx
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -9,25 +9,29 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from sb3_hepn import legacy_paths
+
+legacy_paths.install()
+
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "CentralisedCriticWrapper": "sb3_hepn.wrappers",
-    "make_vec_env": "sb3_hepn.vec_env",
-    "SwarmVecEnv": "sb3_hepn.vec_env",
-    "ValueNorm": "sb3_hepn.value_norm",
+    "CentralisedCriticWrapper": "sb3_hepn.common.wrappers",
+    "make_vec_env": "sb3_hepn.common.vec_env",
+    "SwarmVecEnv": "sb3_hepn.common.vec_env",
+    "ValueNorm": "sb3_hepn.policies.value_norm",
     "HEPNPPO": "sb3_hepn.ppo",
     "HEPNPolicy": "sb3_hepn.policies",
     "EGNNPolicy": "sb3_hepn.policies",
     "GNNPolicy": "sb3_hepn.policies",
-    "MAPPOPolicy": "sb3_hepn.common.policies",
-    "MAPPOMlpPolicy": "sb3_hepn.common.mlp",
-    "ESPPolicy": "sb3_hepn.common.esp",
-    "GCSPolicy": "sb3_hepn.gcs",
-    "Controller": "sb3_hepn.controller",
-    "load_model": "sb3_hepn.models",
-    "evaluate_policy": "sb3_hepn.evaluate",
-    "EvalCallback": "sb3_hepn.callbacks",
+    "MAPPOPolicy": "sb3_hepn.policies.base",
+    "MAPPOMlpPolicy": "sb3_hepn.policies.mlp",
+    "ESPPolicy": "sb3_hepn.policies.esp",
+    "GCSPolicy": "sb3_hepn.policies.gcs",
+    "Controller": "sb3_hepn.deploy.controller",
+    "load_model": "sb3_hepn.run.models",
+    "evaluate_policy": "sb3_hepn.common.evaluation",
+    "EvalCallback": "sb3_hepn.common.callbacks",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -1,5 +1,5 @@
 import sys
 
-from sb3_hepn.cli import main
+from sb3_hepn.run.cli import main
 
 sys.exit(main())

@@ -10,8 +10,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from torch import nn
 
 from envs.layout import GraphLayout, ObservationLayout
-from sb3_hepn.common.mlp import MAPPOMlpPolicy
-from sb3_hepn.common.policies import MAPPOPolicy
+from sb3_hepn.policies.base import MAPPOPolicy
+from sb3_hepn.policies.mlp import MAPPOMlpPolicy
 from sb3_hepn.ppo import HEPNPPO
 
 LAYOUT = ObservationLayout(actor=GraphLayout(slot_types=("agent",) * 2), critic=GraphLayout(slot_types=("agent",) * 3))

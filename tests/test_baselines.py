@@ -11,14 +11,14 @@ from stable_baselines3.common.utils import ConstantSchedule
 
 from envs.layout import GraphLayout, ObservationLayout
 from sb3_hepn import make_vec_env, symmetry
-from sb3_hepn.algos import ALGOS
-from sb3_hepn.common.esp import ESPPolicy
-from sb3_hepn.common.policies import MAPPOPolicy
+from sb3_hepn.common.symmetry import transform_observation
 from sb3_hepn.nn.egn import mask_graph
 from sb3_hepn.nn.graph import observation_to_graph
 from sb3_hepn.policies import EGNNPolicy, GNNPolicy
+from sb3_hepn.policies.base import MAPPOPolicy
+from sb3_hepn.policies.esp import ESPPolicy
 from sb3_hepn.ppo import HEPNPPO
-from sb3_hepn.symmetry import transform_observation
+from sb3_hepn.run.algos import ALGOS
 from tests.helpers import random_orthogonal, rotate, scramble_coord_weights
 
 

@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from sb3_hepn import HEPNPPO
-from sb3_hepn.cli import main
+from sb3_hepn.run.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {
@@ -226,7 +226,7 @@ def test_bad_overrides_are_one_line_exit_2(tmp_path, capsys, extra, message):
 
 
 def test_tensorboard_log_and_the_learning_curve(tmp_path):
-    from sb3_hepn.training import plot_learning_curve, smoothing_window
+    from sb3_hepn.run.training import plot_learning_curve, smoothing_window
 
     tb = tmp_path / "board"
     args = ["train", "--task", "rendezvous", "--config", str(_config(tmp_path)), "-f", str(tmp_path / "runs"),
@@ -248,7 +248,7 @@ def test_tensorboard_log_and_the_learning_curve(tmp_path):
 def test_every_option_has_help():
     import argparse
 
-    from sb3_hepn.cli import _parser
+    from sb3_hepn.run.cli import _parser
 
     parser = _parser()
     subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
@@ -258,7 +258,7 @@ def test_every_option_has_help():
 
 
 def test_defaults_are_shared_and_sections_win(tmp_path):
-    from sb3_hepn.config import load_config
+    from sb3_hepn.run.config import load_config
 
     path = tmp_path / "c.yml"
     path.write_text(yaml.safe_dump({"pursuit_v0": {
@@ -289,9 +289,9 @@ def test_cli_subprocess_has_no_traceback(tmp_path):
 
 def test_shipped_configs_are_valid():
     from envs import TASKS
-    from sb3_hepn.algos import ALGOS
-    from sb3_hepn.config import default_config, load_config
-    from sb3_hepn.models import build_model
+    from sb3_hepn.run.algos import ALGOS
+    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.models import build_model
 
     guided = []
     for task in TASKS:
@@ -347,9 +347,9 @@ def test_bad_arguments_fail_before_any_work(tmp_path, capsys):
 
 
 def test_table1_preset_sets_the_supplements_trainer_settings(tmp_path):
-    from sb3_hepn.config import PRESETS, load_config
     from sb3_hepn.ppo import HEPNPPO
-    from sb3_hepn.schema import ALGO_FIELDS
+    from sb3_hepn.run.config import PRESETS, load_config
+    from sb3_hepn.run.schema import ALGO_FIELDS
 
     config = load_config(_config(tmp_path, n_steps=16, n_epochs=1, ent_coef=0.5), "rendezvous", "hepn",
                          preset="table1")

@@ -1,4 +1,4 @@
-"""MAPPOPolicy (sb3_hepn.common.policies): the contract every policy of HEPNPPO keeps."""
+"""MAPPOPolicy (sb3_hepn.policies.base): the contract every policy of HEPNPPO keeps."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.utils import LinearSchedule
 
 from envs.layout import ObservationLayout
-from sb3_hepn.common.mlp import MAPPOMlpPolicy
+from sb3_hepn.policies.mlp import MAPPOMlpPolicy
 from sb3_hepn.ppo import HEPNPPO
 from tests.mappo_helpers import LAYOUT, AuxPolicy, SharedPolicy, make_env
 

@@ -1,6 +1,6 @@
 """Seeded fuzzing of configs: every malformed value or file ends in one line naming the file and the key.
 
-Cases are generated per declared field (sb3_hepn.schema): values valid by construction (right type,
+Cases are generated per declared field (sb3_hepn.run.schema): values valid by construction (right type,
 inside the range) and invalid by construction (wrong types, NaN, inf, outside the range, null where
 a value is required), and whole files that are not valid configs (random bytes, non-UTF-8 text, deep
 nesting, repeated keys, Python tags).
@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import yaml
 
-from sb3_hepn.algos import ALGOS
-from sb3_hepn.cli import main
-from sb3_hepn.config import ConfigError, load_config
-from sb3_hepn.models import build_model
 from sb3_hepn.ppo import HEPNPPO
-from sb3_hepn.schema import ALGO_FIELDS, POLICY_FIELDS, ZOO_FIELDS, Field
+from sb3_hepn.run.algos import ALGOS
+from sb3_hepn.run.cli import main
+from sb3_hepn.run.config import ConfigError, load_config
+from sb3_hepn.run.models import build_model
+from sb3_hepn.run.schema import ALGO_FIELDS, POLICY_FIELDS, ZOO_FIELDS, Field
 
 BASE = {"n_timesteps": 64, "n_envs": 1, "env_kwargs": {"n_agents": 2, "max_cycles": 8}, "n_steps": 8,
         "policy_kwargs": {"hidden_dim": 8, "message_dim": 4}}

@@ -1,4 +1,4 @@
-"""The robot Controller (sb3_hepn.controller): commands from states, ONNX or torch, headings, configs."""
+"""The robot Controller (sb3_hepn.deploy.controller): commands from states, ONNX or torch, headings, configs."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import yaml
 
 from envs import make_parallel_env
 from sb3_hepn import make_vec_env
-from sb3_hepn.controller import Controller
-from sb3_hepn.onnx_export import export_actor_onnx
+from sb3_hepn.deploy.controller import Controller
+from sb3_hepn.deploy.onnx_export import export_actor_onnx
 from sb3_hepn.ppo import HEPNPPO
 from tests.deploy_helpers import ENV_KWARGS, _model, _predict_on_env, _save, _state, _torch_mean
 
@@ -108,7 +108,7 @@ def test_from_onnx_runs_without_importing_torch(tmp_path):
     path = export_actor_onnx(_model("HEPNPolicy", "rendezvous"), tmp_path / "actor.onnx")
     code = (
         "import sys, numpy as np\n"
-        "from sb3_hepn.controller import Controller\n"
+        "from sb3_hepn.deploy.controller import Controller\n"
         f"c = Controller.from_onnx({str(path)!r}, 'rendezvous', {ENV_KWARGS['rendezvous']!r})\n"
         "a = c.act(np.random.default_rng(0).uniform(-1, 1, (5, 2)), np.zeros((5, 2)))\n"
         "assert a.shape == (5, 2), a.shape\n"

@@ -12,10 +12,10 @@ import pytest
 import torch as th
 
 from envs import make_parallel_env
-from sb3_hepn.controller import Controller
-from sb3_hepn.models import build_model
-from sb3_hepn.onnx_export import export_actor_onnx
-from sb3_hepn.run_files import write_config
+from sb3_hepn.deploy.controller import Controller
+from sb3_hepn.deploy.onnx_export import export_actor_onnx
+from sb3_hepn.run.models import build_model
+from sb3_hepn.run.run_files import write_config
 from tests.deploy_helpers import ENV_KWARGS, _model
 from tests.test_run_directory import _run_config
 

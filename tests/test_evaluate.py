@@ -6,7 +6,7 @@ import numpy as np
 from PIL import Image, ImageSequence
 
 from envs.render import COLOURS
-from sb3_hepn.evaluate import annotate_frame, evaluate
+from sb3_hepn.common.evaluation import annotate_frame, evaluate
 
 
 class _Still:

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_hepn.config import ConfigError, default_config, load_config
 from sb3_hepn.experts import EXPERTS, ObservationExpert
-from sb3_hepn.models import build_model
 from sb3_hepn.ppo import HEPNPPO
 from sb3_hepn.ppo.losses import mappo_losses
+from sb3_hepn.run.config import ConfigError, default_config, load_config
+from sb3_hepn.run.models import build_model
 from tests.mappo_helpers import collect
 
 TASK = "resource_collection"
@@ -142,9 +142,9 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_unguided_configs
     import inspect
 
     from envs import TASKS
-    from sb3_hepn.algos import ALGOS
-    from sb3_hepn.common.policies import MAPPOPolicy
-    from sb3_hepn.config import PRESETS
+    from sb3_hepn.policies.base import MAPPOPolicy
+    from sb3_hepn.run.algos import ALGOS
+    from sb3_hepn.run.config import PRESETS
 
     preset = PRESETS["reward_only"]
     trainer = inspect.signature(HEPNPPO.__init__).parameters

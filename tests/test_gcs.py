@@ -1,4 +1,4 @@
-"""GCS (sb3_hepn.gcs, sb3_hepn.nn.dag): acyclic depth-bounded DAGs, actions conditioned on the parents'
+"""GCS (sb3_hepn.policies.gcs, sb3_hepn.nn.dag): acyclic depth-bounded DAGs, actions conditioned on the parents'
 actions only, the joint log-probability, the trainer's whole teams, save/load, ONNX, learning."""
 
 from __future__ import annotations
@@ -15,8 +15,7 @@ from stable_baselines3.common.logger import Logger
 
 from envs import make_parallel_env
 from sb3_hepn import HEPNPPO, make_vec_env
-from sb3_hepn.algos import ALGOS
-from sb3_hepn.gcs import GCSPolicy
+from sb3_hepn.deploy.onnx_export import export_gcs_onnx
 from sb3_hepn.nn.dag import (
     acyclic_structure,
     dag_depth,
@@ -26,10 +25,11 @@ from sb3_hepn.nn.dag import (
     priority_order,
     state_uniforms,
 )
-from sb3_hepn.onnx_export import export_gcs_onnx
+from sb3_hepn.policies.gcs import GCSPolicy
+from sb3_hepn.policies.team_critic import check_team_rows
 from sb3_hepn.ppo.buffers import whole_teams
 from sb3_hepn.ppo.losses import mappo_losses
-from sb3_hepn.team_critic import check_team_rows
+from sb3_hepn.run.algos import ALGOS
 from tests.helpers import learn_rendezvous
 from tests.test_team_critic import _NoCallback, _start
 
@@ -420,7 +420,7 @@ def test_registry_and_bad_arguments() -> None:
 
 # ---------------------------------------------------------------- save / load, CLI, ONNX
 def test_train_save_load_eval_and_safe_eval(tmp_path) -> None:
-    from sb3_hepn.cli import main
+    from sb3_hepn.run.cli import main
 
     section = {"n_timesteps": 384, "n_envs": 2, "env_kwargs": {"n_agents": 3, "max_cycles": 32}, "n_steps": 32,
                "n_epochs": 2, "policy_kwargs": {"net_arch": [32, 32], "hidden_dim": 16, "max_depth": 2}}
@@ -455,8 +455,8 @@ def test_train_save_load_eval_and_safe_eval(tmp_path) -> None:
 def test_onnx_exports_match_torch(tmp_path) -> None:
     import onnxruntime
 
-    from sb3_hepn.controller import Controller
-    from sb3_hepn.onnx_export import check_onnx, env_observations
+    from sb3_hepn.deploy.controller import Controller
+    from sb3_hepn.deploy.onnx_export import check_onnx, env_observations
 
     env_kwargs = dict(n_agents=4, visual_range=0.6)
     venv = make_vec_env("rendezvous", 1, env_kwargs, seed=0)
@@ -518,7 +518,7 @@ def test_gcs_ppo_learns_rendezvous() -> None:
 
 
 def test_the_cli_exports_gcs_as_the_team_decision(tmp_path, capsys) -> None:
-    from sb3_hepn.cli import main
+    from sb3_hepn.run.cli import main
     from tests.test_cli import _config
 
     config = _config(tmp_path, algo="gcs", policy="GCSPolicy", policy_kwargs={"net_arch": [16]})

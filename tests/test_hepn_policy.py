@@ -7,8 +7,8 @@ import torch
 
 from envs import TASKS, make_parallel_env
 from sb3_hepn import HEPNPPO, CentralisedCriticWrapper, make_vec_env
+from sb3_hepn.common.symmetry import random_orthogonal, transform_observation
 from sb3_hepn.policies import HEPNPolicy
-from sb3_hepn.symmetry import random_orthogonal, transform_observation
 from tests.helpers import learn_rendezvous, scramble_coord_weights
 from tests.helpers import random_orthogonal as orthogonal_matrix
 
@@ -170,9 +170,9 @@ def test_the_shipped_rendezvous_defaults_solve_the_task():
     """``make train TASK=rendezvous``'s settings (the zoo config's HEPN section), on a seed that
     nothing else fixes and a fifth of the shipped budget: the deterministic policy scores 0.9 or
     more against the scripted reference (measured: 1.0 at 40k agent-steps on seeds 0 and 1)."""
-    from sb3_hepn.config import default_config, load_config
-    from sb3_hepn.evaluate import evaluate
-    from sb3_hepn.models import build_model
+    from sb3_hepn.common.evaluation import evaluate
+    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.models import build_model
 
     config = load_config(default_config("rendezvous"), "rendezvous", "hepn", {})
     assert config.algo_kwargs["n_steps"] == 50 and config.env_kwargs["visual_range"] == 2.0

@@ -10,9 +10,9 @@ import torch
 from benchmarks import imitation
 from envs import make_parallel_env
 from envs.references import ReactiveAssignAndGo, run_episode
-from sb3_hepn.config import default_config, load_config
-from sb3_hepn.models import build_model
-from sb3_hepn.wrappers import CentralisedCriticWrapper
+from sb3_hepn.common.wrappers import CentralisedCriticWrapper
+from sb3_hepn.run.config import default_config, load_config
+from sb3_hepn.run.models import build_model
 
 ENV = {"n_agents": 3, "max_cycles": 25}
 

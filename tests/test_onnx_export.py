@@ -1,4 +1,4 @@
-"""ONNX export of the actor (sb3_hepn.onnx_export): onnxruntime reproduces torch."""
+"""ONNX export of the actor (sb3_hepn.deploy.onnx_export): onnxruntime reproduces torch."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_hepn.onnx_export import check_onnx, env_observations, export_actor_onnx
+from sb3_hepn.deploy.onnx_export import check_onnx, env_observations, export_actor_onnx
 from sb3_hepn.ppo import HEPNPPO
 from tests.deploy_helpers import ENV_KWARGS, POLICY_KWARGS, _model, _perturb, _save, _session, _torch_mean
 

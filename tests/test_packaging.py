@@ -90,7 +90,7 @@ def _site_with(dists: set[str], site: Path) -> None:
 
 def test_controller_from_onnx_runs_with_the_deploy_extra_only(tmp_path) -> None:
     from sb3_hepn import make_vec_env
-    from sb3_hepn.onnx_export import export_actor_onnx
+    from sb3_hepn.deploy.onnx_export import export_actor_onnx
     from sb3_hepn.ppo import HEPNPPO
 
     venv = make_vec_env("resource_collection", 1, dict(n_agents=3, n_obstacles=1), seed=0)
@@ -103,7 +103,7 @@ def test_controller_from_onnx_runs_with_the_deploy_extra_only(tmp_path) -> None:
         "import sys\n"
         f"sys.path[:0] = [{str(tmp_path / 'site')!r}, {str(ROOT)!r}]\n"
         "import numpy as np\n"
-        "from sb3_hepn.controller import Controller\n"
+        "from sb3_hepn.deploy.controller import Controller\n"
         f"c = Controller.from_onnx({str(onnx_path)!r}, 'resource_collection', {{'n_agents': 3, 'n_obstacles': 1}})\n"
         "rng = np.random.default_rng(0)\n"
         "cmd = c.act(rng.uniform(-1, 1, (3, 2)), np.zeros((3, 2)), pool_positions=rng.uniform(-1, 1, (2, 2)),\n"

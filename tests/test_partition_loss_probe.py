@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from benchmarks import partition_loss as probe
-from sb3_hepn.config import default_config, load_config
-from sb3_hepn.models import build_model
 from sb3_hepn.nn.hierarchy import partition_loss
+from sb3_hepn.run.config import default_config, load_config
+from sb3_hepn.run.models import build_model
 
 
 def _model(n_agents: int = 2):

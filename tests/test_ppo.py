@@ -12,8 +12,8 @@ from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.utils import LinearSchedule
 
-from sb3_hepn.common.mlp import MAPPOMlpPolicy
-from sb3_hepn.common.policies import MAPPOPolicy
+from sb3_hepn.policies.base import MAPPOPolicy
+from sb3_hepn.policies.mlp import MAPPOMlpPolicy
 from sb3_hepn.ppo import HEPNPPO
 from tests.mappo_helpers import LAYOUT, AuxPolicy, OtherAuxPolicy, PointEnv, collect, make_env, make_model, params
 
@@ -234,7 +234,7 @@ def test_learns_point_env() -> None:
 
 # ---------------------------------------------------------------------- real task
 def test_learns_rendezvous() -> None:
-    from sb3_hepn.vec_env import make_vec_env
+    from sb3_hepn.common.vec_env import make_vec_env
 
     kwargs = dict(n_agents=4, visual_range=10.0, max_cycles=50)
 

@@ -5,8 +5,8 @@ import json
 import torch
 
 from benchmarks import probe
-from sb3_hepn.config import default_config, load_config
-from sb3_hepn.models import build_model
+from sb3_hepn.run.config import default_config, load_config
+from sb3_hepn.run.models import build_model
 
 OVERRIDES = {"env_kwargs": {"n_agents": 2, "max_cycles": 20}, "n_envs": 1, "n_steps": 16,
              "policy_kwargs": {"net_arch": [16]}}

@@ -1,4 +1,4 @@
-"""Runs on disk (sb3_hepn.training): resume after kills and corrupt checkpoints, interrupts at update
+"""Runs on disk (sb3_hepn.run.training): resume after kills and corrupt checkpoints, interrupts at update
 boundaries, the run lock, config changes on resume, atomic files."""
 
 from __future__ import annotations
@@ -22,10 +22,10 @@ import yaml
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 
 from sb3_hepn import HEPNPPO
-from sb3_hepn.cli import main
-from sb3_hepn.config import ConfigError, RunConfig, validate_section
-from sb3_hepn.models import resume_model
-from sb3_hepn.run_files import (
+from sb3_hepn.run.cli import main
+from sb3_hepn.run.config import ConfigError, RunConfig, validate_section
+from sb3_hepn.run.models import resume_model
+from sb3_hepn.run.run_files import (
     MANIFEST,
     check_resumed_config,
     lock_run_directory,
@@ -34,7 +34,7 @@ from sb3_hepn.run_files import (
     sha256,
     write_config,
 )
-from sb3_hepn.training import StopRequest, TeamReturnLogger, TrainingInterrupted, train
+from sb3_hepn.run.training import StopRequest, TeamReturnLogger, TrainingInterrupted, train
 from tests.test_cli import ROOT, TINY, _config
 
 #: agent-steps of one rollout (one update) of TINY: copies x agents x n_steps
@@ -302,7 +302,7 @@ def test_a_second_training_in_a_locked_run_directory_is_one_line_exit_2(tmp_path
 
 def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
     run = tmp_path / "run"
-    code = ("import sys; from pathlib import Path; from sb3_hepn.run_files import lock_run_directory\n"
+    code = ("import sys; from pathlib import Path; from sb3_hepn.run.run_files import lock_run_directory\n"
             f"with lock_run_directory(Path({str(run)!r})):\n    print('locked', flush=True); sys.stdin.read()\n")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True)

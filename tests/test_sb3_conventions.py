@@ -10,7 +10,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormali
 
 from envs import make_parallel_env
 from sb3_hepn import HEPNPPO, EvalCallback, evaluate_policy, make_vec_env
-from sb3_hepn.callbacks import RolloutProgressBar
+from sb3_hepn.common.callbacks import RolloutProgressBar
 from tests.mappo_helpers import LAYOUT, PointEnv
 
 SMALL = dict(hidden_dim=8, message_dim=4)

@@ -1,6 +1,6 @@
 """Every speed-up path against the plain path it replaces, on the three tasks.
 
-- **Traced inference** (:attr:`~sb3_hepn.common.policies.MAPPOPolicy.trace_inference`): without
+- **Traced inference** (:attr:`~sb3_hepn.policies.base.MAPPOPolicy.trace_inference`): without
   gradients (rollouts, ``predict``) a graph policy's actor runs as a TorchScript trace, one per
   input shape. It must give the eager actor's means on any rows of that shape, follow every
   weight update, be rebuilt after ``.to()``, stay out of pickles and leave the gradient path

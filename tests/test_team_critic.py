@@ -16,9 +16,9 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
 from envs import TASKS
 from sb3_hepn import HEPNPPO, make_vec_env
+from sb3_hepn.common.symmetry import random_orthogonal, transform_observation
+from sb3_hepn.policies.team_critic import TeamCritic, check_team_rows
 from sb3_hepn.ppo.buffers import whole_teams
-from sb3_hepn.symmetry import random_orthogonal, transform_observation
-from sb3_hepn.team_critic import TeamCritic, check_team_rows
 
 GRAPH_POLICIES = ["HEPNPolicy", "EGNNPolicy", "GNNPolicy"]
 

@@ -23,11 +23,11 @@ import torch as th
 import yaml
 
 from sb3_hepn import HEPNPPO
-from sb3_hepn.cli import main
-from sb3_hepn.config import ConfigError
-from sb3_hepn.models import build_model, load_model, load_trusted_zip, resume_model, set_parameters_safely
-from sb3_hepn.onnx_export import env_observations
-from sb3_hepn.run_files import MANIFEST, read_manifest
+from sb3_hepn.deploy.onnx_export import env_observations
+from sb3_hepn.run.cli import main
+from sb3_hepn.run.config import ConfigError
+from sb3_hepn.run.models import build_model, load_model, load_trusted_zip, resume_model, set_parameters_safely
+from sb3_hepn.run.run_files import MANIFEST, read_manifest
 from tests.test_cli import _cli, _config
 from tests.test_run_directory import ROLLOUT, _copy, _run_config, _state, _train
 
@@ -425,7 +425,7 @@ def test_a_malformed_manifest_is_one_line(run, tmp_path):
 
 
 def test_from_model_safe_and_plain_refuse_the_same_malformed_zip(run, members, tmp_path):
-    from sb3_hepn.controller import Controller
+    from sb3_hepn.deploy.controller import Controller
 
     path = tmp_path / "run" / "model.zip"
     shutil.copytree(run, path.parent)

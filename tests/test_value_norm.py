@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_hepn.value_norm import ValueNorm
+from sb3_hepn.policies.value_norm import ValueNorm
 
 
 def _reference_ema(batches: list[np.ndarray], beta: float, eps: float, min_var: float) -> tuple[float, float]:

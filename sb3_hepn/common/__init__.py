@@ -1,1 +1,1 @@
-"""Policy layers shared by every method: the MAPPO policy base, the MLP and ESP."""
+"""Env-side tools shared by every algorithm: vectorisation, the critic's wrapper, symmetry, evaluation, callbacks."""

@@ -168,7 +168,7 @@ def state_uniforms(state: Tensor, n: int) -> Tensor:
     modulo ``2^31 - 1``, then per edge a few multiply-add-xorshift rounds), so the result is the
     same on every device and for every batch layout: the rows that a rollout stored give back the
     very numbers it drew from. The state changes every step, so over a rollout the numbers behave
-    like independent uniforms (:mod:`sb3_hepn.gcs` draws Bernoulli edges ``u < q`` with them).
+    like independent uniforms (:mod:`sb3_hepn.policies.gcs` draws Bernoulli edges ``u < q`` with them).
 
     :param state: ``(T, K)`` any features that identify the team state (GCS: the agents' ego blocks)
     :param n: agents per team

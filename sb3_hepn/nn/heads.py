@@ -5,7 +5,7 @@ Every graph policy's actor and critic is a :class:`GraphHead`. A head reads one 
 node 0 the ego at the origin), masks absent nodes (:func:`~sb3_hepn.nn.egn.mask_graph`: an agent
 outside the visual range has exactly no influence) and reads its network out at node 0
 (:meth:`GraphHead.forward`), or at the first R nodes of given graphs (:meth:`GraphHead.node_values`,
-for :class:`~sb3_hepn.team_critic.TeamCritic`). Subclasses implement :meth:`GraphHead.node_outputs`.
+for :class:`~sb3_hepn.policies.team_critic.TeamCritic`). Subclasses implement :meth:`GraphHead.node_outputs`.
 
 - :class:`HEPNHead`: HEPN (:class:`~sb3_hepn.nn.hepn.HEPN`); sets the partition loss;
 - :class:`EGNNHead`: flat EGN layers with an equivariant readout (HEPN without the hierarchy);
@@ -56,10 +56,10 @@ class GraphHead(nn.Module):
         ``"value"`` (a normalised value)
     :param use_sin: feed the pseudo-scalar ``sin(theta)`` (SO(2)- instead of O(2)-equivariant)
     :param team: the head reads :func:`~sb3_hepn.nn.graph.team_graph` graphs (inside a
-        :class:`~sb3_hepn.team_critic.TeamCritic`), whose node features differ
+        :class:`~sb3_hepn.policies.team_critic.TeamCritic`), whose node features differ
     """
 
-    #: name under which :class:`~sb3_hepn.common.policies.MAPPOPolicy` reports ``last_auxiliary_loss``
+    #: name under which :class:`~sb3_hepn.policies.base.MAPPOPolicy` reports ``last_auxiliary_loss``
     auxiliary_loss_name: ClassVar[str] = "auxiliary_loss"
 
     def __init__(self, layout: GraphLayout, out: str, use_sin: bool = False, team: bool = False) -> None:

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from stable_baselines3.common.policies import BasePolicy
 
-from sb3_hepn.common.esp import ESPPolicy
-from sb3_hepn.common.mlp import MAPPOMlpPolicy
-from sb3_hepn.gcs import GCSPolicy
-from sb3_hepn.policies import EGNNPolicy, GNNPolicy, HEPNPolicy
+from sb3_hepn.policies.esp import ESPPolicy
+from sb3_hepn.policies.gcs import GCSPolicy
+from sb3_hepn.policies.graph import EGNNPolicy, GNNPolicy, HEPNPolicy
+from sb3_hepn.policies.mlp import MAPPOMlpPolicy
 
 MlpPolicy = MAPPOMlpPolicy
 

@@ -26,8 +26,8 @@ from stable_baselines3.common.utils import (
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.ppo import PPO
 
-from sb3_hepn.callbacks import RolloutProgressBar
-from sb3_hepn.common.policies import MAPPOPolicy
+from sb3_hepn.common.callbacks import RolloutProgressBar
+from sb3_hepn.policies.base import MAPPOPolicy
 from sb3_hepn.ppo.buffers import TeamRolloutBuffer, whole_teams
 from sb3_hepn.ppo.losses import mappo_losses
 from sb3_hepn.ppo.policies import POLICY_ALIASES
@@ -41,7 +41,7 @@ class HEPNPPO(PPO):
 
     Every row of the ``VecEnv`` is one agent (``n_envs`` = copies x agents, see
     :func:`sb3_hepn.make_vec_env`); all agents share the policy, a
-    :class:`~sb3_hepn.common.policies.MAPPOPolicy` built from ``policy_kwargs=dict(layout=venv.layout)``.
+    :class:`~sb3_hepn.policies.base.MAPPOPolicy` built from ``policy_kwargs=dict(layout=venv.layout)``.
     docs/method.md ("Training") explains each setting and what differs from PPO and MAPPO.
 
     =============================  ==========================================================
@@ -73,7 +73,7 @@ class HEPNPPO(PPO):
     clipping its own network's gradients.
 
     :param policy: the policy (an alias of :data:`~sb3_hepn.ppo.policies.POLICY_ALIASES`, e.g.
-        ``"HEPNPolicy"``, or a :class:`~sb3_hepn.common.policies.MAPPOPolicy` subclass)
+        ``"HEPNPolicy"``, or a :class:`~sb3_hepn.policies.base.MAPPOPolicy` subclass)
     :param env: the environment (a VecEnv of agents, e.g. from :func:`sb3_hepn.make_vec_env`)
     :param learning_rate: learning rate of the actor, a float or an SB3 schedule (progress 1 -> 0)
     :param critic_learning_rate: learning rate of the critic, a float or an SB3 schedule
@@ -284,7 +284,7 @@ class HEPNPPO(PPO):
 
     # ------------------------------------------------------------------ teams
     def _team_size(self) -> int | None:
-        """N if the policy wants whole teams (its :attr:`~sb3_hepn.common.policies.MAPPOPolicy.team_size`:
+        """N if the policy wants whole teams (its :attr:`~sb3_hepn.policies.base.MAPPOPolicy.team_size`:
         a team critic, or an actor that decides for whole teams) and the rows hold whole teams, else ``None``."""
         team_size = self.policy.team_size
         return None if team_size is None or self.n_envs % team_size else team_size

@@ -33,10 +33,10 @@ import yaml
 
 from envs import TASKS, make_parallel_env
 from sb3_hepn.experts import EXPERTS
-from sb3_hepn.schema import ALGO_FIELDS, POLICY_FIELDS, ZOO_FIELDS, Field, FieldError, check, to_yaml
+from sb3_hepn.run.schema import ALGO_FIELDS, POLICY_FIELDS, ZOO_FIELDS, Field, FieldError, check, to_yaml
 
 #: the shipped configs, one ``<task>.yml`` per task (package data; the repository's ``zoo_configs/``)
-CONFIG_DIR = Path(__file__).resolve().parent / "zoo_configs"
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "zoo_configs"
 #: RL Zoo keys that are not constructor arguments of the algorithm
 ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "policy_kwargs", "env_kwargs", "env_wrapper", "callback")
 #: named sets of settings that win over a config file's (and lose to the command line's overrides)
@@ -108,7 +108,7 @@ def _parameters(fn) -> dict[str, inspect.Parameter]:
 
 
 def _checked(fields: dict[str, Field], key: str, value: Any, where: str) -> Any:
-    """``value`` checked against its declared field (:mod:`sb3_hepn.schema`), or ConfigError."""
+    """``value`` checked against its declared field (:mod:`sb3_hepn.run.schema`), or ConfigError."""
     try:
         return check(fields[key], value)
     except FieldError as error:
@@ -206,7 +206,7 @@ def load_config(path: str | Path, task: str, algo: str, overrides: dict[str, Any
 
     :param path: the yaml file
     :param task: the task
-    :param algo: the method (a key of :data:`sb3_hepn.algos.ALGOS`)
+    :param algo: the method (a key of :data:`sb3_hepn.run.algos.ALGOS`)
     :param overrides: section keys that win over the file's (``--hyperparams``, ``--env-kwargs``),
         validated like the file's
     :param preset: a name of :data:`PRESETS`, whose settings win over the file's (``table1``: the
@@ -214,7 +214,7 @@ def load_config(path: str | Path, task: str, algo: str, overrides: dict[str, Any
     """
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r} (expected one of {', '.join(PRESETS)})")
-    from sb3_hepn.algos import ALGOS
+    from sb3_hepn.run.algos import ALGOS
 
     path = Path(path)
     if task not in TASKS:
@@ -245,8 +245,8 @@ def load_config(path: str | Path, task: str, algo: str, overrides: dict[str, Any
 
 def validate_section(section: dict[str, Any], task: str, algo: str, where: str) -> RunConfig:
     """Validate one method section (see :func:`load_config`): every key known, every value of its
-    declared type and range (:mod:`sb3_hepn.schema`), and the run within the resource limits."""
-    from sb3_hepn.algos import ALGOS
+    declared type and range (:mod:`sb3_hepn.run.schema`), and the run within the resource limits."""
+    from sb3_hepn.run.algos import ALGOS
 
     spec = ALGOS[algo]
     if "n_timesteps" not in section:
@@ -326,7 +326,7 @@ def _check_resources(env: Any, n_envs: int, n_steps: int, where: str) -> None:
 
 
 def read_run_config(run_dir: str | Path) -> dict[str, Any]:
-    """Read the ``config.yml`` of a run directory, as :func:`sb3_hepn.training.train` writes it.
+    """Read the ``config.yml`` of a run directory, as :func:`sb3_hepn.run.training.train` writes it.
 
     The file holds ``task``, ``algo``, ``seed``, ``env_kwargs`` and ``config`` (the resolved
     section, in the schema of :meth:`RunConfig.to_yaml_dict`). A file in that schema alone

@@ -2,12 +2,12 @@
 
 - :class:`MAPPOPolicy`: the base of every policy: a decentralised actor and a centralised
   critic that share nothing, an isotropic Gaussian, value normalisation, two optimizers;
-- the MLP baseline, :class:`~sb3_hepn.common.mlp.MAPPOMlpPolicy`, and ESP beside it, the same MLP
-  with O(2) augmentation and a consistency loss, in :mod:`sb3_hepn.common.mlp` and
-  :mod:`sb3_hepn.common.esp`.
+- the MLP baseline, :class:`~sb3_hepn.policies.mlp.MAPPOMlpPolicy`, and ESP beside it, the same MLP
+  with O(2) augmentation and a consistency loss, in :mod:`sb3_hepn.policies.mlp` and
+  :mod:`sb3_hepn.policies.esp`.
 
 The graph policies (HEPN and its graph baselines) build on :class:`MAPPOPolicy` in
-:mod:`sb3_hepn.policies`. Observation rows are flat vectors ``[actor (local) part | critic
+:mod:`sb3_hepn.policies.graph`. Observation rows are flat vectors ``[actor (local) part | critic
 (global) part]`` described by an :class:`envs.layout.ObservationLayout`, which every policy
 needs in ``policy_kwargs`` (``policy_kwargs=dict(layout=venv.layout)``).
 """
@@ -28,7 +28,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from envs.layout import ObservationLayout
-from sb3_hepn.value_norm import ValueNorm
+from sb3_hepn.policies.value_norm import ValueNorm
 
 __all__ = ["MAPPOPolicy"]
 
@@ -288,7 +288,7 @@ class MAPPOPolicy(ActorCriticPolicy):
     @property
     def critic_team_size(self) -> int | None:
         """Agents per team state if the critic can evaluate whole teams at once (a
-        :class:`~sb3_hepn.team_critic.TeamCritic`), else ``None``."""
+        :class:`~sb3_hepn.policies.team_critic.TeamCritic`), else ``None``."""
         return getattr(self.critic, "team_size", None)
 
     @property

@@ -10,8 +10,8 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import Tensor, nn
 
 from envs.layout import GraphLayout, ObservationLayout
-from sb3_hepn.common.mlp import MAPPOMlpPolicy
-from sb3_hepn.symmetry import random_orthogonal, transform_observation
+from sb3_hepn.common.symmetry import random_orthogonal, transform_observation
+from sb3_hepn.policies.mlp import MAPPOMlpPolicy
 
 __all__ = ["ESPPolicy", "ESPActor", "ESPCritic"]
 
@@ -71,7 +71,7 @@ class ESPPolicy(MAPPOMlpPolicy):
 
     In each forward pass with gradients enabled (the trainer's), the actor also evaluates a
     randomly rotated/reflected and translated copy ``T s`` of its observation (one random
-    transformation per row, :func:`~sb3_hepn.symmetry.transform_observation`); its
+    transformation per row, :func:`~sb3_hepn.common.symmetry.transform_observation`); its
     ``consistency_loss`` is ``consistency_coef * mean ||mu(T s) - Q mu(s)||^2`` plus the
     critic's ``value_consistency_coef * mean (V(T s) - V(s))^2``, added to the PPO loss as it
     is (``partition_coef`` does not scale it). Rollouts (no gradients) cost nothing extra. The

@@ -5,7 +5,7 @@ observation in, its mean velocity command out); :func:`export_gcs_onnx` writes G
 decision or its halves (:func:`trace_to_onnx` does the tracing and the metadata of both);
 :func:`check_onnx` checks that onnxruntime
 reproduces torch on real or synthetic observation rows. Run it from the command line with
-``python -m sb3_hepn export``; :class:`sb3_hepn.controller.Controller` runs an exported file.
+``python -m sb3_hepn export``; :class:`sb3_hepn.deploy.controller.Controller` runs an exported file.
 
 Exported graph: input ``"observation"`` ``(B, layout.actor.size)`` float32 (the actor part of
 the observation rows, i.e. ``env.observation_rows``), output ``"action"`` ``(B, 2)``
@@ -36,8 +36,8 @@ META_PREFIX = "sb3_hepn."
 
 
 def as_policy(model_or_policy: Any):
-    """The :class:`~sb3_hepn.common.policies.MAPPOPolicy` of a model (``model.policy``) or the policy itself."""
-    from sb3_hepn.common.policies import MAPPOPolicy
+    """The :class:`~sb3_hepn.policies.base.MAPPOPolicy` of a model (``model.policy``) or the policy itself."""
+    from sb3_hepn.policies.base import MAPPOPolicy
 
     policy = getattr(model_or_policy, "policy", model_or_policy)
     if not isinstance(policy, MAPPOPolicy):
@@ -131,7 +131,7 @@ def export_actor_onnx(model_or_policy: Any, path: str | Path, opset: int = 17, c
     ``sb3_hepn.clipped``.
 
     :param model_or_policy: a :class:`~sb3_hepn.HEPNPPO` model or its
-        :class:`~sb3_hepn.common.policies.MAPPOPolicy` (HEPN or MLP)
+        :class:`~sb3_hepn.policies.base.MAPPOPolicy` (HEPN or MLP)
     :param path: the ``.onnx`` file to write (parent folders are created)
     :param opset: ONNX opset version
     :param clip: clamp the output to the action space's bounds inside the graph. Default
@@ -276,9 +276,9 @@ def export_gcs_onnx(model_or_policy: Any, path: str | Path, part: str = "team", 
     - ``part="team"``: ``"observation"`` ``(T * N, D)`` local rows of whole teams (row ``k * N + a``
       is agent ``a`` of team ``k``) -> ``"action"`` ``(T * N, A)``, the deterministic decision
       (generator, DAG ``[q > 1/2]``, levels, means level by level) in one graph. It has the
-      inputs, outputs and metadata of :func:`~sb3_hepn.onnx_export.export_actor_onnx` (plus
+      inputs, outputs and metadata of :func:`~sb3_hepn.deploy.onnx_export.export_actor_onnx` (plus
       ``sb3_hepn.team_size``), so :meth:`Controller.from_onnx <sb3_hepn.Controller.from_onnx>`
-      and :func:`~sb3_hepn.onnx_export.check_onnx` run it: a host that sees the whole team (the
+      and :func:`~sb3_hepn.deploy.onnx_export.check_onnx` run it: a host that sees the whole team (the
       motion-capture computer) computes every robot's command.
     - ``part="generator"``: ``"observation"`` ``(T * N, D)`` -> ``"structure"`` ``(T, N, N)``
       (``[t, i, j] = 1``: i is a parent of j) and ``"level"`` ``(T, N)``: the coordinator's half.
@@ -304,7 +304,7 @@ def export_gcs_onnx(model_or_policy: Any, path: str | Path, part: str = "team", 
     import torch as th
     from torch import Tensor, nn
 
-    from sb3_hepn.gcs import ONNX_PARTS, GCSPolicy
+    from sb3_hepn.policies.gcs import ONNX_PARTS, GCSPolicy
 
     policy = as_policy(model_or_policy)
     if not isinstance(policy, GCSPolicy):

@@ -46,8 +46,8 @@ def _check_output_dir(path: str, option: str) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    from sb3_hepn.algos import ALGOS
-    from sb3_hepn.config import PRESETS
+    from sb3_hepn.run.algos import ALGOS
+    from sb3_hepn.run.config import PRESETS
 
     parser = argparse.ArgumentParser(prog="sb3_hepn", description="Train, evaluate and export HEPN swarm policies.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -97,8 +97,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_train(args) -> None:
-    from sb3_hepn.config import default_config, load_config, parse_overrides
-    from sb3_hepn.training import train
+    from sb3_hepn.run.config import default_config, load_config, parse_overrides
+    from sb3_hepn.run.training import train
 
     task = args.task[:-3] if args.task.endswith("_v0") else args.task
     _check_count(args.seed, "--seed", MAX_SEED, low=0)
@@ -125,9 +125,9 @@ def cmd_train(args) -> None:
 def cmd_eval(args) -> None:
     import torch
 
-    from sb3_hepn.config import parse_overrides
-    from sb3_hepn.evaluate import evaluate, write_json
-    from sb3_hepn.models import load_model, with_env_kwargs
+    from sb3_hepn.common.evaluation import evaluate, write_json
+    from sb3_hepn.run.config import parse_overrides
+    from sb3_hepn.run.models import load_model, with_env_kwargs
 
     torch.set_num_threads(1)  # batches of N rows: extra threads only add synchronisation
     model_path = Path(args.model)
@@ -154,9 +154,9 @@ def cmd_eval(args) -> None:
 
 
 def cmd_export(args) -> None:
-    from sb3_hepn.gcs import GCSPolicy
-    from sb3_hepn.models import load_model
-    from sb3_hepn.onnx_export import check_onnx, export_actor_onnx, export_gcs_onnx
+    from sb3_hepn.deploy.onnx_export import check_onnx, export_actor_onnx, export_gcs_onnx
+    from sb3_hepn.policies.gcs import GCSPolicy
+    from sb3_hepn.run.models import load_model
 
     model_path = Path(args.model)
     if not model_path.is_file():
@@ -174,7 +174,7 @@ def cmd_export(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sb3_hepn.config import ConfigError
+    from sb3_hepn.run.config import ConfigError
 
     args = _parser().parse_args(argv)
     try:

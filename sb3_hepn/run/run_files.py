@@ -23,7 +23,7 @@ from typing import Any
 
 import yaml
 
-from sb3_hepn.config import ConfigError, RunConfig, read_yaml
+from sb3_hepn.run.config import ConfigError, RunConfig, read_yaml
 
 CHECKPOINT_PATTERN = re.compile(r"ckpt_(\d+)\.zip$")
 #: the checkpoints' sha256 digests, in the checkpoint directory

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from sb3_hepn.policies import GraphPolicy
+from sb3_hepn.policies.graph import GraphPolicy
 from sb3_hepn.ppo import HEPNPPO
 
 

@@ -10,7 +10,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from envs.layout import ObservationLayout
-from sb3_hepn.common.policies import MAPPOPolicy
+from sb3_hepn.policies.base import MAPPOPolicy
 
 __all__ = ["MAPPOMlpPolicy"]
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from envs import make_parallel_env
 from envs.references import normalised_score, yardstick
-from sb3_hepn.wrappers import CentralisedCriticWrapper
+from sb3_hepn.common.wrappers import CentralisedCriticWrapper
 
 
 def _stack(records: list[dict[str, float]]) -> dict[str, np.ndarray]:

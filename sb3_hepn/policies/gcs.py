@@ -24,7 +24,7 @@ here and every adaptation to our continuous velocity actions and to CTDE; in sho
 
 The critic is MAPPO's MLP on the global part, row by row. Execution needs whole teams: the DAG
 is a function of all N local observations, and an agent needs its parents' actions
-(:func:`sb3_hepn.onnx_export.export_gcs_onnx` lists what a deployment needs).
+(:func:`sb3_hepn.deploy.onnx_export.export_gcs_onnx` lists what a deployment needs).
 """
 
 from __future__ import annotations
@@ -38,7 +38,6 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import Tensor, nn
 
 from envs.layout import GraphLayout, ObservationLayout
-from sb3_hepn.common.mlp import MAPPOMlpPolicy
 from sb3_hepn.nn.dag import (
     DAGGenerator,
     GeneratorOutput,
@@ -48,11 +47,12 @@ from sb3_hepn.nn.dag import (
     priority_order,
     state_uniforms,
 )
-from sb3_hepn.team_critic import check_team_rows, team_size_of
+from sb3_hepn.policies.mlp import MAPPOMlpPolicy
+from sb3_hepn.policies.team_critic import check_team_rows, team_size_of
 
 __all__ = ["GCSActor", "GCSPolicy"]
 
-#: what :func:`sb3_hepn.onnx_export.export_gcs_onnx` can write
+#: what :func:`sb3_hepn.deploy.onnx_export.export_gcs_onnx` can write
 ONNX_PARTS = ("team", "actor", "generator")
 
 
@@ -61,7 +61,7 @@ class GCSActor(nn.Module):
 
     Rows come in whole teams, in agent order: row ``k * N + a`` is agent ``a`` of team ``k`` (the
     order of :func:`~sb3_hepn.make_vec_env`'s rows). :meth:`forward` is the deterministic team
-    decision (the contract of :class:`~sb3_hepn.common.policies.MAPPOPolicy`'s actor: local rows in,
+    decision (the contract of :class:`~sb3_hepn.policies.base.MAPPOPolicy`'s actor: local rows in,
     means out); :meth:`decide` also samples; :meth:`conditional_means` is the training pass.
 
     :param body: MAPPO's MLP on a local row (``LayerNorm`` and the hidden layers)
@@ -234,7 +234,7 @@ class GCSPolicy(MAPPOMlpPolicy):
     :param dag_coef: weight of the DAGness loss ``tr(e^{P~ o P~}) - N`` (NOTEARS; ``P~``: the soft
         adjacency with the edge probabilities detached, so that it trains the agents' order)
     :param depth_coef: weight of the depth loss ``sum(P~^D) / N``
-    :param kwargs: the arguments of :class:`~sb3_hepn.common.policies.MAPPOMlpPolicy`
+    :param kwargs: the arguments of :class:`~sb3_hepn.policies.base.MAPPOMlpPolicy`
         (``net_arch=[128, 128]`` for the actor's body and the critic, ...)
     """
 

@@ -1,6 +1,6 @@
 """A training run: ``runs/<task>/<algo>_seed<k>/``, its episode log, interrupts, checkpoints, curves.
 
-A run directory holds (see :mod:`sb3_hepn.run_files` for the files' guarantees):
+A run directory holds (see :mod:`sb3_hepn.run.run_files` for the files' guarantees):
 
 - ``config.yml``: the resolved config; ``model.zip``: the final model;
 - ``checkpoints/ckpt_<agent_steps>.zip`` and ``checkpoints/manifest.json``;
@@ -23,9 +23,9 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from envs.references import yardstick
-from sb3_hepn.config import RunConfig
-from sb3_hepn.models import build_model, resume_model
-from sb3_hepn.run_files import (
+from sb3_hepn.run.config import RunConfig
+from sb3_hepn.run.models import build_model, resume_model
+from sb3_hepn.run.run_files import (
     atomic_write,
     check_resumed_config,
     latest_checkpoint,

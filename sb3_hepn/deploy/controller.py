@@ -4,13 +4,13 @@
 velocity commands for every robot: it computes each robot's observation row with a private
 copy of the task env (so the observations are exactly those of training) and runs the actor
 on all robots in one batch. It runs from a saved :class:`~sb3_hepn.HEPNPPO` zip (torch) or
-from an exported ONNX file (:mod:`sb3_hepn.onnx_export`; onnxruntime only, torch is not
+from an exported ONNX file (:mod:`sb3_hepn.deploy.onnx_export`; onnxruntime only, torch is not
 imported).
 
 A ROS node in a few lines (ROS 2, ``rclpy``; the message handling is the node's)::
 
     import numpy as np
-    from sb3_hepn.controller import Controller
+    from sb3_hepn.deploy.controller import Controller
 
     ctrl = Controller.from_model("runs/rendezvous/model.zip")   # task from runs/rendezvous/config.yml
     # or, without torch: Controller.from_onnx("actor.onnx", "rendezvous", {"n_agents": 4})
@@ -34,7 +34,7 @@ import numpy as np
 
 from envs import TASKS, make_parallel_env
 from envs.validation import MAGNITUDE_LIMIT
-from sb3_hepn.onnx_export import META_PREFIX, as_policy, onnx_session, torch_actor
+from sb3_hepn.deploy.onnx_export import META_PREFIX, as_policy, onnx_session, torch_actor
 
 __all__ = ["Controller"]
 
@@ -101,7 +101,7 @@ class Controller:
     ``ValueError`` naming ``policy`` if the actor's output is not finite.
 
     :param policy: a :class:`~sb3_hepn.HEPNPPO` model, its
-        :class:`~sb3_hepn.common.policies.MAPPOPolicy`, or a function ``local rows (B, D) float32 ->
+        :class:`~sb3_hepn.policies.base.MAPPOPolicy`, or a function ``local rows (B, D) float32 ->
         mean actions (B, 2)`` (numpy), as :meth:`from_onnx` builds
     :param env: an instance of the task env (``envs.<task>_v0.parallel_env(...)``, wrapped
         or not) with the same number of agents and entities as in training; the controller
@@ -165,14 +165,14 @@ class Controller:
         :param device: torch device of the policy
         :param safe: never unpickle the zip: rebuild the model from the run's ``config.yml`` (as
             the CLI writes it) with trusted code and read its tensors only, as ``eval --safe``
-            does (:func:`sb3_hepn.models.load_model`). Otherwise ``HEPNPPO.load``, which
+            does (:func:`sb3_hepn.run.models.load_model`). Otherwise ``HEPNPPO.load``, which
             unpickles the zip (only for files you trust)
         :param kwargs: the remaining arguments of :class:`Controller`
         :raises ConfigError: (a ``ValueError``) a malformed zip or run config, in one line
         """
-        from sb3_hepn.config import read_run_config
-        from sb3_hepn.models import load_model, load_trusted_zip
         from sb3_hepn.ppo import HEPNPPO
+        from sb3_hepn.run.config import read_run_config
+        from sb3_hepn.run.models import load_model, load_trusted_zip
 
         path = Path(path)
         zip_path = path if path.suffix == ".zip" or not path.with_suffix(".zip").exists() else path.with_suffix(".zip")

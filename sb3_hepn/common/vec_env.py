@@ -23,7 +23,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 
 from envs import TASKS, make_parallel_env
 from envs.layout import ObservationLayout
-from sb3_hepn.wrappers import CentralisedCriticWrapper
+from sb3_hepn.common.wrappers import CentralisedCriticWrapper
 
 
 class SwarmVecEnv(VecEnv):

@@ -4,9 +4,9 @@
 - :class:`EGNNPolicy`: flat EGN layers, HEPN without the cluster/remap hierarchy (its ablation);
 - :class:`GNNPolicy`: message passing on raw coordinates (not equivariant).
 
-Each is a :class:`~sb3_hepn.common.policies.MAPPOPolicy` whose actor and critic are
+Each is a :class:`~sb3_hepn.policies.base.MAPPOPolicy` whose actor and critic are
 :class:`~sb3_hepn.nn.heads.GraphHead` s. The actor reads the ego's local graph; the critic by
-default the team graph of :class:`~sb3_hepn.team_critic.TeamCritic` (in training one graph per
+default the team graph of :class:`~sb3_hepn.policies.team_critic.TeamCritic` (in training one graph per
 team state gives every agent its value at its own node; ``team_critic=False``: the ego-centred
 global graph of each row). The MLP policies live in :mod:`sb3_hepn.common`.
 """
@@ -20,10 +20,10 @@ from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from envs.layout import GraphLayout, ObservationLayout
-from sb3_hepn.common.mlp import MAPPOMlpPolicy  # noqa: F401  (the old import path, kept for saved models)
-from sb3_hepn.common.policies import MAPPOPolicy
 from sb3_hepn.nn.heads import EGNNHead, GNNHead, GraphHead, HEPNHead
-from sb3_hepn.team_critic import TeamCritic
+from sb3_hepn.policies.base import MAPPOPolicy
+from sb3_hepn.policies.mlp import MAPPOMlpPolicy  # noqa: F401  (the old import path, kept for saved models)
+from sb3_hepn.policies.team_critic import TeamCritic
 
 __all__ = ["GraphPolicy", "HEPNPolicy", "EGNNPolicy", "GNNPolicy"]
 
@@ -38,7 +38,7 @@ class GraphPolicy(MAPPOPolicy):
     """Base of the graph policies: the arguments they share and the actor/critic assembly.
 
     A subclass stores its own arguments as attributes of the same name (see
-    :class:`~sb3_hepn.common.policies.MAPPOPolicy`) and implements :meth:`_head`.
+    :class:`~sb3_hepn.policies.base.MAPPOPolicy`) and implements :meth:`_head`.
 
     :param observation_space: a 1-D ``Box`` of length ``layout.size``
     :param action_space: a 2-D ``Box`` (planar velocity)
@@ -50,12 +50,12 @@ class GraphPolicy(MAPPOPolicy):
         node pairs and dominate the cost (None: ``hidden_dim``)
     :param use_sin: also feed the pseudo-scalar ``sin(theta)``, which makes an equivariant
         policy only SO(2)-equivariant
-    :param team_critic: the critic reads the team graph (:class:`~sb3_hepn.team_critic.TeamCritic`);
+    :param team_critic: the critic reads the team graph (:class:`~sb3_hepn.policies.team_critic.TeamCritic`);
         False: the ego-centred global graph of each row (with the ego-relative scalars)
     :param mean_radius: bound the norm of the action mean below this speed with a smooth radial
         squash (:func:`~sb3_hepn.nn.heads.radial_squash`: the direction and the equivariance are
         kept); ``None``: unbounded, the action box clips each axis
-    :param kwargs: the remaining arguments of :class:`~sb3_hepn.common.policies.MAPPOPolicy`
+    :param kwargs: the remaining arguments of :class:`~sb3_hepn.policies.base.MAPPOPolicy`
     """
 
     needs_raw_observations = True
@@ -124,7 +124,7 @@ class HEPNPolicy(GraphPolicy):
     :param coord_hidden_dim: hidden width of the coordinate MLPs ``phi_x`` (None: ``message_dim``)
     :param kwargs: the shared graph arguments of :class:`GraphPolicy` (``hidden_dim=64``,
         ``n_layers=1``: EGN layers before the cluster module, ``message_dim=16``, ``use_sin``,
-        ``team_critic``) and those of :class:`~sb3_hepn.common.policies.MAPPOPolicy`
+        ``team_critic``) and those of :class:`~sb3_hepn.policies.base.MAPPOPolicy`
     """
 
     def __init__(
@@ -165,7 +165,7 @@ class EGNNPolicy(GraphPolicy):
     :param layout: the observation layout (required; ``venv.layout``)
     :param coord_hidden_dim: hidden width of phi_x (None: ``message_dim``)
     :param kwargs: the shared graph arguments of :class:`GraphPolicy` (``n_layers=1``: HEPN's
-        low-level EGN) and those of :class:`~sb3_hepn.common.policies.MAPPOPolicy`
+        low-level EGN) and those of :class:`~sb3_hepn.policies.base.MAPPOPolicy`
     """
 
     def __init__(
@@ -199,7 +199,7 @@ class GNNPolicy(GraphPolicy):
     :param use_sin: also feed ``sin(theta)`` (default True: the network is not equivariant
         anyway, so it gets the whole observation, as the MLP does)
     :param kwargs: the other shared graph arguments of :class:`GraphPolicy` and those of
-        :class:`~sb3_hepn.common.policies.MAPPOPolicy`
+        :class:`~sb3_hepn.policies.base.MAPPOPolicy`
     """
 
     def __init__(

@@ -8,7 +8,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback as SB3EvalCallback
 from stable_baselines3.common.callbacks import ProgressBarCallback
 
-from sb3_hepn.evaluate import evaluate_policy
+from sb3_hepn.common.evaluation import evaluate_policy
 
 __all__ = ["EvalCallback", "RolloutProgressBar"]
 
