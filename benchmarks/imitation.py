@@ -2,9 +2,10 @@
 
 Reinforcement learning from the team reward leaves Resource Collection at about half the
 reference's score, while a scripted policy that uses only what each agent sees
-(:class:`envs.references.ReactiveAssignAndGo`) scores as well as the true-state reference. This
+(:class:`envs.scripted.ReactiveAssignAndGo`) scores as well as the true-state reference. This
 probe separates what the policy can represent from what PPO finds: it fits the actor's mean to
-that scripted policy's commands by DAgger (Ross et al., 2011) and scores the result.
+that scripted policy's commands (the task's teacher, :data:`envs.scripted.TEACHERS`) by DAgger
+(Ross et al., 2011) and scores the result.
 
 Each iteration plays ``--episodes`` episodes, labels every row it visits with the scripted
 policy's command at that state, fits the actor's mean to all labels so far (squared error, Adam,
@@ -36,12 +37,9 @@ from typing import Any
 import numpy as np
 
 from benchmarks.probe import cli_overrides, finished_rows
-from envs.references import LocalCentroid, ReactiveAssignAndGo
+from envs.scripted import TEACHERS
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the decentralised scripted policy imitated on each task (Pursuit has none: its chase reads the
-#: prey's true position)
-EXPERTS = {"rendezvous": LocalCentroid, "resource_collection": ReactiveAssignAndGo}
 
 
 def play(env: Any, model: Any, expert: Any, beta: float, rng: np.random.Generator,
@@ -116,8 +114,8 @@ def imitate(task: str, algo: str, seed: int, overrides: dict[str, Any], iteratio
     from sb3_hepn.run.config import default_config, load_config
     from sb3_hepn.run.models import build_model
 
-    if task not in EXPERTS:
-        raise ValueError(f"--task: no decentralised scripted policy to imitate on {task!r}; one of {list(EXPERTS)}")
+    if task not in TEACHERS:
+        raise ValueError(f"--task: no decentralised scripted policy to imitate on {task!r}; one of {list(TEACHERS)}")
     if algo == "gcs":
         raise ValueError("--algo gcs: its actor acts after its parents in a sampled DAG, not from one row")
     th.set_num_threads(1)
@@ -129,7 +127,7 @@ def imitate(task: str, algo: str, seed: int, overrides: dict[str, Any], iteratio
     generator = th.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     env = CentralisedCriticWrapper(make_parallel_env(task, **config.env_kwargs))
-    expert = EXPERTS[task]()
+    expert = TEACHERS[task]()
     finetune = finetune or FineTune()
     rows, labels = [], []
     start, evaluating = time.perf_counter(), 0.0
@@ -195,7 +193,7 @@ def finetune_ppo(model: Any, finetune: FineTune, record: Any) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", default="resource_collection", choices=sorted(EXPERTS), help="the task")
+    parser.add_argument("--task", default="resource_collection", choices=sorted(TEACHERS), help="the task")
     parser.add_argument("--algo", default="hepn", help="the method whose policy imitates")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds")
     parser.add_argument("--iterations", type=int, default=8, help="DAgger iterations")

@@ -305,7 +305,7 @@ def _mean_std(values: list[float]) -> str:
 def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float = 0.9) -> str:
     """Tables and figures of the grid, per task and team size, from the stored cells.
 
-    Scores are normalised, ``(R - R_random) / (R_reference - R_random)`` (:mod:`envs.references`):
+    Scores are normalised, ``(R - R_random) / (R_reference - R_random)`` (:mod:`envs.scoring`):
     the deterministic policy after training (in-dist, mirrored start, transfer to another team
     size, each against the yardstick of its own episodes), and the training curves (the stochastic
     policy's episodes, 10-episode moving mean, against the in-dist yardstick).

@@ -12,31 +12,24 @@ from pathlib import Path
 import numpy as np
 
 from envs import TASKS, make_parallel_env
-from envs.references import (
-    REFERENCES,
-    Centroid,
-    Chase,
-    LocalAssignAndGo,
-    LocalCentroid,
-    NearestPool,
-    ReactiveAssignAndGo,
-    UniformRandom,
-    run_episode,
-)
+from envs.scoring import run_episode
+from envs.scripted import SCRIPTED, UniformRandom
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the policies shown per task, the reference first, each with the env arguments it is played at
-#: (the decentralised ones depend on the visual range: they are shown at 1.0 and 2.0)
-POLICIES = {"rendezvous": {"centroid (reference)": (Centroid, {}),
-                           "local centroid (decentralised)": (LocalCentroid, {}),
-                           "local centroid (decentralised), visual range 2.0": (LocalCentroid, {"visual_range": 2.0})},
-            "pursuit": {"chase (reference)": (Chase, {})},
+#: the scripted policies shown per task (names in :data:`envs.scripted.SCRIPTED`), the reference
+#: first, each with the env arguments it is played at (the decentralised ones depend on the visual
+#: range: they are shown at 1.0 and 2.0)
+POLICIES = {"rendezvous": {
+                "centroid (reference)": ("centroid", {}),
+                "local centroid (decentralised)": ("local_centroid", {}),
+                "local centroid (decentralised), visual range 2.0": ("local_centroid", {"visual_range": 2.0})},
+            "pursuit": {"chase (reference)": ("chase", {})},
             "resource_collection": {
-                "assign and go (reference)": (REFERENCES["resource_collection"], {}),
-                "nearest pool (no agreement)": (NearestPool, {}),
-                "local assign and go (decentralised)": (LocalAssignAndGo, {}),
-                "local assign and go (decentralised), visual range 2.0": (LocalAssignAndGo, {"visual_range": 2.0}),
-                "reactive assign and go (decentralised, replanned every step)": (ReactiveAssignAndGo, {})}}
+                "assign and go (reference)": ("assign_and_go", {}),
+                "nearest pool (no agreement)": ("nearest_pool", {}),
+                "local assign and go (decentralised)": ("local_assign_and_go", {}),
+                "local assign and go (decentralised), visual range 2.0": ("local_assign_and_go", {"visual_range": 2.0}),
+                "reactive assign and go (decentralised, replanned every step)": ("reactive_assign_and_go", {})}}
 
 
 def table(agents: list[int], episodes: int) -> str:
@@ -48,14 +41,14 @@ def table(agents: list[int], episodes: int) -> str:
              "|---|---|" + "---|" * len(agents)]
     for task in TASKS:
         rows = {**POLICIES[task], "uniformly random": (None, {})}
-        for name, (cls, env_kwargs) in rows.items():
+        for label, (name, env_kwargs) in rows.items():
             cells = []
             for n in agents:
                 env = make_parallel_env(task, n_agents=n, **env_kwargs)
                 seeds = range(10_000, 10_000 + episodes)
-                returns = [run_episode(env, cls() if cls else UniformRandom(s), s) for s in seeds]
+                returns = [run_episode(env, SCRIPTED[name]() if name else UniformRandom(s), s) for s in seeds]
                 cells.append(f"{np.mean(returns):.1f} ± {np.std(returns):.1f}")
-            lines.append(f"| {task} | {name} | " + " | ".join(cells) + " |")
+            lines.append(f"| {task} | {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

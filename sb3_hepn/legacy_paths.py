@@ -39,6 +39,7 @@ OLD_PATHS: dict[str, str] = {
     "sb3_hepn.onnx_export": "sb3_hepn.deploy.onnx_export",
     "sb3_hepn.controller": "sb3_hepn.deploy.controller",
     "sb3_hepn.export": "sb3_hepn.deploy",
+    "sb3_hepn.experts": "envs.scripted",
 }
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_hepn.experts import EXPERTS, ObservationExpert
+from envs.scripted import EXPERTS, ObservationExpert
 from sb3_hepn.ppo import HEPNPPO
 from sb3_hepn.ppo.losses import mappo_losses
 from sb3_hepn.run.config import ConfigError, default_config, load_config

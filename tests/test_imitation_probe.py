@@ -9,7 +9,8 @@ import torch
 
 from benchmarks import imitation
 from envs import make_parallel_env
-from envs.references import ReactiveAssignAndGo, run_episode
+from envs.scoring import run_episode
+from envs.scripted import ReactiveAssignAndGo
 from sb3_hepn.common.wrappers import CentralisedCriticWrapper
 from sb3_hepn.run.config import default_config, load_config
 from sb3_hepn.run.models import build_model

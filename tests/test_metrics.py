@@ -7,7 +7,7 @@ import pytest
 
 from envs import make_parallel_env
 from envs.layout import EGO_DIM
-from envs.references import yardstick
+from envs.scoring import yardstick
 from sb3_hepn.common.evaluation import _stack, evaluate
 
 DT = 0.1

@@ -1,15 +1,23 @@
-"""Scripted references (envs.references): the assignment is optimal, commands are sane, and they beat random."""
+"""The scripted policies (envs.scripted), the solver (envs.assignment) and scoring (envs.scoring): the
+assignment is optimal, commands are sane, the registry is consistent, and the references beat random."""
 
 from __future__ import annotations
 
 import itertools
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from envs import TASKS, make_parallel_env
-from envs.references import (
+from envs.assignment import balanced_assignment, hungarian
+from envs.scoring import normalised_score, run_episode, yardstick
+from envs.scripted import (
+    EXPERTS,
     REFERENCES,
+    SCRIPTED,
+    TEACHERS,
     AssignAndGo,
     Centroid,
     Chase,
@@ -18,11 +26,6 @@ from envs.references import (
     NearestPool,
     ReactiveAssignAndGo,
     UniformRandom,
-    balanced_assignment,
-    hungarian,
-    normalised_score,
-    run_episode,
-    yardstick,
 )
 
 
@@ -275,3 +278,32 @@ def test_references_beat_random_by_far(task) -> None:
     assert random == pytest.approx(np.mean([run_episode(env, UniformRandom(s), s) for s in seeds]))
     assert reference - random > 0.5 * abs(random)
     assert normalised_score(reference, reference, random) == 1.0 and normalised_score(random, reference, random) == 0
+
+
+def test_every_registered_policy_plays_its_task_and_the_tables_are_registry_entries(rng) -> None:
+    """Each entry builds its class with its arguments and commands every agent of its task inside the
+    box; the references and teachers are entries of their own task, the experts those that plan from
+    observation rows."""
+    for name, entry in SCRIPTED.items():
+        policy = entry()
+        assert type(policy) is entry.policy and all(getattr(policy, k) == v for k, v in entry.arguments.items())
+        env = make_parallel_env(entry.task, n_agents=4)
+        env.reset(seed=int(rng.integers(10_000)))
+        policy.reset(env)
+        command = policy.act(env)
+        assert command.shape == (4, 2) and np.all(np.abs(command) <= env.v_max + 1e-12), name
+    registered = list(SCRIPTED.values())
+    assert set(REFERENCES) == set(TASKS) and set(TEACHERS) <= set(TASKS)
+    assert all(entry in registered and entry.task == task for table in (REFERENCES, TEACHERS)
+               for task, entry in table.items())
+    assert set(EXPERTS) == {n for n, e in SCRIPTED.items() if hasattr(e.policy, "act_on_observations")} != set()
+
+
+def test_envs_stay_numpy_only_and_the_old_path_gives_the_same_objects() -> None:
+    """Importing the scripted policies, the solver, the scoring and their old path (envs.references)
+    loads neither torch nor SB3, and the old path holds the new modules' very objects."""
+    script = ("import sys, envs.assignment as a, envs.references as r, envs.scoring as s, envs.scripted as p\n"
+              "assert not [m for m in sys.modules if m.split('.')[0] in ('torch', 'stable_baselines3', 'sb3_hepn')]\n"
+              "assert all(getattr(r, n) is getattr(a, n, getattr(s, n, getattr(p, n, None))) for n in r.__all__)\n")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from envs import make_parallel_env
-from envs.references import normalised_score, yardstick
+from envs.scoring import normalised_score, yardstick
 from sb3_hepn.common.wrappers import CentralisedCriticWrapper
 
 
@@ -50,7 +50,7 @@ def evaluate(
     :param gif: write the first episode as an animated GIF here
     :param normalise: also play the task's scripted reference and uniformly random commands on the
         same episodes and report ``normalised_score = (R - R_random) / (R_reference - R_random)``
-        (:mod:`envs.references`)
+        (:mod:`envs.scoring`)
     :return: team return mean/std and the mean of each task metric (see the README)
     """
     kwargs = dict(env_kwargs or {})

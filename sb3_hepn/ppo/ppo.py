@@ -93,7 +93,7 @@ class HEPNPPO(PPO):
     :param partition_coef: weight of the policy's ``partition_loss`` (HEPN's Eq. 11); other
         auxiliary losses (ESP's ``consistency_loss``) carry their own weights
     :param expert: a scripted expert that labels observation rows with its commands
-        (:class:`~sb3_hepn.experts.ObservationExpert`); ``None``: no imitation term
+        (:class:`~envs.scripted.ObservationExpert`); ``None``: no imitation term
     :param imitation_coef: weight of the imitation term ``||mean - expert command||^2`` (a float
         or an SB3 schedule); must be positive with an expert and 0 without one
     :param gradient_chunk_size: if set, evaluate each minibatch in chunks of at most this many

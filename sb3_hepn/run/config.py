@@ -32,7 +32,7 @@ from typing import Any
 import yaml
 
 from envs import TASKS, make_parallel_env
-from sb3_hepn.experts import EXPERTS
+from envs.scripted import EXPERTS
 from sb3_hepn.run.schema import ALGO_FIELDS, POLICY_FIELDS, ZOO_FIELDS, Field, FieldError, check, to_yaml
 
 #: the shipped configs, one ``<task>.yml`` per task (package data; the repository's ``zoo_configs/``)

@@ -18,8 +18,8 @@ from typing import Any
 import torch as th
 from stable_baselines3.common.save_util import recursive_getattr
 
+from envs.scripted import make_expert
 from sb3_hepn.common.vec_env import make_vec_env
-from sb3_hepn.experts import make_expert
 from sb3_hepn.run.algos import ALGOS
 from sb3_hepn.run.config import ConfigError, RunConfig, env_id, read_run_config, validate_env_kwargs, validate_section
 from sb3_hepn.run.run_files import MANIFEST, checkpoints, config_errors, read_manifest, sha256

@@ -19,7 +19,7 @@ import torch as th
 from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
-from sb3_hepn.experts import EXPERTS
+from envs.scripted import EXPERTS
 
 #: names the configs may use for classes
 ACTIVATIONS: dict[str, type[nn.Module]] = {

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from envs.references import yardstick
+from envs.scoring import yardstick
 from sb3_hepn.run.config import RunConfig
 from sb3_hepn.run.models import build_model, resume_model
 from sb3_hepn.run.run_files import (
@@ -194,7 +194,7 @@ def plot_learning_curve(csv_path: Path, png_path: Path, title: str,
     :param csv_path: the run's ``returns.csv`` (an empty plot without it)
     :param png_path: the PNG to write
     :param title: the plot's title
-    :param yardstick: ``(R_reference, R_random)`` of the run's env (:func:`envs.references.yardstick`)
+    :param yardstick: ``(R_reference, R_random)`` of the run's env (:func:`envs.scoring.yardstick`)
     """
     import matplotlib
 
