@@ -50,8 +50,9 @@ def training_terms(model, tag: str) -> dict:
     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
     named = [(name, p) for name, p in policy.actor.network.named_parameters() if p.requires_grad]
     params = [p for _, p in named]
-    log_prob = policy._distribution(policy._mean_actions(policy._features(obs))).log_prob(actions)
-    partition = policy.actor.last_auxiliary_loss
+    mean_actions, losses = policy.actor.forward_with_losses(policy._features(obs)[:, policy.layout.actor_slice])
+    log_prob = policy._distribution(mean_actions).log_prob(actions)
+    partition = losses["partition_loss"]
     policy_loss = -(advantages * log_prob).mean()
     grads = {"policy": torch.autograd.grad(policy_loss, params, retain_graph=True, allow_unused=True),
              "partition": torch.autograd.grad(partition, params, allow_unused=True)}

@@ -75,8 +75,7 @@ def params(module: nn.Module) -> dict[str, th.Tensor]:
 
 
 class _AuxModule(nn.Module):
-    """Wraps a network; sets ``last_auxiliary_loss = mean_rows(obs_0 ** 2) * sum(aux ** 2)``,
-    reported as ``name``.
+    """Wraps a network; its auxiliary loss ``name`` is ``mean_rows(obs_0 ** 2) * sum(aux ** 2)``.
 
     ``aux`` enters nothing but the auxiliary loss, so it moves only through that term.
     """
@@ -85,12 +84,13 @@ class _AuxModule(nn.Module):
         super().__init__()
         self.net = net
         self.aux = nn.Parameter(th.tensor([1.0, -2.0]))
-        self.auxiliary_loss_name = name
-        self.last_auxiliary_loss: th.Tensor | None = None
+        self.name = name
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        self.last_auxiliary_loss = (x[:, 0] ** 2).mean() * (self.aux**2).sum()
         return self.net(x)
+
+    def forward_with_losses(self, x: th.Tensor) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+        return self.net(x), {self.name: (x[:, 0] ** 2).mean() * (self.aux**2).sum()}
 
 
 class AuxPolicy(MAPPOMlpPolicy):
@@ -104,9 +104,13 @@ class AuxPolicy(MAPPOMlpPolicy):
 
 
 class OtherAuxPolicy(AuxPolicy):
-    """The same with an auxiliary loss of another name, which partition_coef must not scale."""
+    """The same with an auxiliary loss of another name, weighted by the policy (3.0), not by partition_coef."""
 
     aux_name = "consistency_loss"
+    aux_weight = 3.0
+
+    def auxiliary_loss_weights(self) -> dict[str, float]:
+        return {self.aux_name: self.aux_weight}
 
 
 class SharedPolicy(MAPPOPolicy):

@@ -167,10 +167,13 @@ def test_gnn_not_equivariant_but_permutation_invariant(venv_obs) -> None:
 
 # ---------------------------------------------------------------- ESP
 def _esp_loss(policy: ESPPolicy, obs: th.Tensor, seed: int = 123) -> th.Tensor:
+    """The weighted sum of ESP's consistency losses, as the trainer adds it."""
     th.manual_seed(seed)
-    policy.evaluate_actions_normalized(obs, th.zeros(obs.shape[0], 2))
-    loss = policy.auxiliary_loss()
-    assert loss is not None and loss.shape == ()
+    losses = policy.evaluate_actions_normalized(obs, th.zeros(obs.shape[0], 2)).auxiliary_losses
+    weights = policy.auxiliary_loss_weights()
+    assert set(losses) == set(weights) == {"consistency_loss", "value_consistency_loss"}
+    loss = sum(weights[name] * value for name, value in losses.items())
+    assert loss.shape == ()
     return loss
 
 
@@ -180,9 +183,9 @@ def test_esp_loss_formula_and_no_cost_without_grad(venv_obs) -> None:
     policy = make_policy(ESPPolicy, venv, consistency_coef=2.0, value_consistency_coef=0.5, translation_std=0.7)
     part = obs[:, venv.layout.actor_slice]
     th.manual_seed(5)
-    mean = policy.actor(part)
-    loss = policy.actor.last_auxiliary_loss
-    assert loss is not None and loss.item() > 0
+    mean, losses = policy.actor.forward_with_losses(part)
+    loss = policy.auxiliary_loss_weights()["consistency_loss"] * losses["consistency_loss"]
+    assert loss.item() > 0
     # the same random transformation, drawn again: the loss is 2 * mean ||mu(Ts) - Q mu(s)||^2
     th.manual_seed(5)
     q = symmetry.random_orthogonal(part.shape[0])
@@ -191,17 +194,18 @@ def test_esp_loss_formula_and_no_cost_without_grad(venv_obs) -> None:
     part_t = transform_observation(part, ObservationLayout(actor=venv.layout.actor), q, t)
     expected = 2.0 * (policy.actor.net(part_t) - th.einsum("bij,bj->bi", q, mean)).pow(2).sum(-1).mean()
     th.testing.assert_close(loss, expected)
-    # both the actor and the critic contribute
-    policy.evaluate_actions_normalized(obs, th.zeros(obs.shape[0], 2))
-    assert policy.actor.last_auxiliary_loss.item() > 0 and policy.critic.last_auxiliary_loss.item() > 0
+    # both the actor and the critic contribute, the critic's weighted by value_consistency_coef
+    losses = policy.evaluate_actions_normalized(obs, th.zeros(obs.shape[0], 2)).auxiliary_losses
+    assert losses["consistency_loss"].item() > 0 and losses["value_consistency_loss"].item() > 0
+    assert policy.auxiliary_loss_weights() == {"consistency_loss": 2.0, "value_consistency_loss": 0.5}
     # rollouts: no augmented forward, no loss
     calls = []
     handle = policy.actor.net.register_forward_hook(lambda *_: calls.append(1))
     with th.no_grad():
         policy(obs)
-        policy.evaluate_actions_normalized(obs, th.zeros(obs.shape[0], 2))
+        losses = policy.evaluate_actions_normalized(obs, th.zeros(obs.shape[0], 2)).auxiliary_losses
     handle.remove()
-    assert len(calls) == 2 and policy.auxiliary_loss() is None
+    assert len(calls) == 2 and losses == {}
 
 
 def test_esp_consistency_loss_decreases_when_trained(venv_obs) -> None:

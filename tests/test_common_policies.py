@@ -104,8 +104,9 @@ def test_all_paths_agree_and_values_are_denormalised() -> None:
         ev_values, ev_log_prob, _ = policy.evaluate_actions(obs, actions)
         assert th.equal(ev_values, values)
         th.testing.assert_close(ev_log_prob, log_prob)
-        norm_values, _, _ = policy.evaluate_actions_normalized(obs, actions)
-        assert th.equal(norm_values, raw)
+        evaluation = policy.evaluate_actions_normalized(obs, actions)
+        assert th.equal(evaluation.values, raw)
+        assert th.equal(evaluation.mean_actions, actions) and evaluation.auxiliary_losses == {}
         assert th.equal(policy.get_distribution(obs).distribution.mean, actions)
         assert th.equal(policy._predict(obs, deterministic=True), actions)
 
@@ -113,13 +114,12 @@ def test_all_paths_agree_and_values_are_denormalised() -> None:
 def test_auxiliary_loss_contract() -> None:
     policy = AuxPolicy(*SPACES, LinearSchedule(1e-3, 0, 1), layout=LAYOUT)
     obs = th.randn(4, LAYOUT.size)
-    policy.evaluate_actions_normalized(obs, th.zeros(4, 2))
+    losses = policy.evaluate_actions_normalized(obs, th.zeros(4, 2)).auxiliary_losses
     actor_x0, critic_x0 = obs[:, LAYOUT.actor_slice][:, 0], obs[:, LAYOUT.critic_slice][:, 0]
     expected = (actor_x0**2).mean() * 5.0 + (critic_x0**2).mean() * 5.0  # sum(aux ** 2) = 1 + 4
-    th.testing.assert_close(policy.auxiliary_loss(), expected)
-    # a module that does not set it contributes nothing, and stale values are cleared
+    assert set(losses) == {"partition_loss"}  # the actor's and the critic's, summed by name
+    th.testing.assert_close(losses["partition_loss"], expected)
+    # a module without forward_with_losses contributes nothing, and the policy keeps no state of the pass
     mlp = _policy()
-    assert mlp.auxiliary_loss() is None
-    mlp.actor.last_auxiliary_loss = th.tensor(5.0)
-    mlp.evaluate_actions_normalized(obs, th.zeros(4, 2))
-    assert mlp.auxiliary_loss() is None
+    assert mlp.evaluate_actions_normalized(obs, th.zeros(4, 2)).auxiliary_losses == {}
+    assert not any(name.startswith("last_") for name in vars(mlp))

@@ -40,8 +40,8 @@ def test_hepn_under_the_fused_layers_equals_eager_hepn_on_every_task(ext, task):
 
     def outputs_and_gradients() -> list[torch.Tensor]:
         policy.zero_grad(set_to_none=True)
-        values, log_prob, _ = policy.evaluate_actions_normalized(obs, actions, team_size=5)  # the trainer's path
-        loss = values.sum() + log_prob.sum() + policy.auxiliary_loss()
+        values, log_prob, _, _, losses = policy.evaluate_actions_normalized(obs, actions, team_size=5)  # trainer's
+        loss = values.sum() + log_prob.sum() + sum(losses.values())
         loss.backward()
         grads = [p.grad.clone() for p in policy.parameters() if p.grad is not None]
         return [values.detach(), log_prob.detach(), *grads]

@@ -28,7 +28,6 @@ from sb3_hepn.nn.dag import (
 from sb3_hepn.policies.gcs import GCSPolicy
 from sb3_hepn.policies.team_critic import check_team_rows
 from sb3_hepn.ppo.buffers import whole_teams
-from sb3_hepn.ppo.losses import mappo_losses
 from sb3_hepn.run.algos import ALGOS
 from tests.helpers import learn_rendezvous
 from tests.test_team_critic import _NoCallback, _start
@@ -249,12 +248,12 @@ def test_actions_depend_on_the_parents_actions_and_on_no_other() -> None:
     with th.no_grad():  # the networks directly: SB3's preprocessing would cast float64 rows to float32
         _, structure, _ = policy.actor.graph(policy.actor.teams(local), sample=True)
         structure = structure.bool()
-        base = policy.actor.conditional_means(local, actions).reshape(-1, 4, 2)
+        base = policy.actor.conditional_means(local, actions)[0].reshape(-1, 4, 2)
         parent_pairs = non_parent_pairs = 0
         for i in range(4):
             moved = actions.reshape(-1, 4, 2).clone()
             moved[:, i] += th.tensor([0.3, -0.2], dtype=th.float64)
-            means = policy.actor.conditional_means(local, moved.reshape(-1, 2)).reshape(-1, 4, 2)
+            means = policy.actor.conditional_means(local, moved.reshape(-1, 2))[0].reshape(-1, 4, 2)
             change = (means - base).abs().amax(-1)                               # (T, N)
             for t, j in itertools.product(range(len(base)), range(4)):
                 if structure[t, i, j]:
@@ -267,8 +266,8 @@ def test_actions_depend_on_the_parents_actions_and_on_no_other() -> None:
         # a parent's action enters as executed: beyond the box it is the box's edge
         far, edge = actions.reshape(-1, 4, 2).clone(), actions.reshape(-1, 4, 2).clone()
         far[:, 0, 0], edge[:, 0, 0] = 7.0, 1.0
-        th.testing.assert_close(policy.actor.conditional_means(local, far.reshape(-1, 2)),
-                                policy.actor.conditional_means(local, edge.reshape(-1, 2)), rtol=0, atol=0)
+        th.testing.assert_close(policy.actor.conditional_means(local, far.reshape(-1, 2))[0],
+                                policy.actor.conditional_means(local, edge.reshape(-1, 2))[0], rtol=0, atol=0)
 
 
 def _one_agent_at_a_time(policy: GCSPolicy, obs: th.Tensor, actions: th.Tensor, structure: th.Tensor,
@@ -307,7 +306,7 @@ def test_joint_log_prob_is_the_product_of_the_conditionals() -> None:
         actions, log_prob = policy.actions_and_log_prob(obs)                    # the rollout: level by level
         _, structure, level = policy.decision_graph(obs)
         assert (dag_depth(structure) >= 2).double().mean() > 0.5 and (dag_depth(structure) == 3).any()
-        _, train_log_prob, entropy = policy.evaluate_actions_normalized(obs, actions, 4)  # one pass
+        _, train_log_prob, entropy, *_ = policy.evaluate_actions_normalized(obs, actions, 4)  # one pass
         means, alone = _one_agent_at_a_time(policy, obs, actions, structure, level)
     th.testing.assert_close(train_log_prob, log_prob, rtol=0, atol=1e-5)
     th.testing.assert_close(alone.flatten(), log_prob, rtol=0, atol=1e-4)
@@ -331,30 +330,31 @@ def test_dag_loss_formula_and_gradients() -> None:
     policy = _model(venv, policy_kwargs=dict(dag_coef=2.0, depth_coef=0.5, max_depth=2)).policy
     obs = _rows(venv)
     actions = th.zeros(len(obs), 2)
-    policy.evaluate_actions_normalized(obs, actions, 4)
-    losses = policy.auxiliary_losses()
-    assert set(losses) == {"dag_loss"}
+    losses = policy.evaluate_actions_normalized(obs, actions, 4).auxiliary_losses
+    assert set(losses) == {"dag_loss", "depth_loss"}
+    assert policy.auxiliary_loss_weights() == {"dag_loss": 2.0, "depth_loss": 0.5}
     out = policy.actor.generator(policy.actor.teams(obs[:, venv.layout.actor_slice]))
     p = out.edge.detach() * out.order
-    expected = 2.0 * dagness(p).mean() + 0.5 * depth_excess(p, 2).mean()
-    th.testing.assert_close(losses["dag_loss"], expected)
+    th.testing.assert_close(losses["dag_loss"], dagness(p).mean())
+    th.testing.assert_close(losses["depth_loss"], depth_excess(p, 2).mean())
     assert losses["dag_loss"] > 0
+    weighted = 2.0 * losses["dag_loss"] + 0.5 * losses["depth_loss"]
     # its gradient shapes the agents' order, not the edge probabilities (only the return does)
     policy.zero_grad()
-    losses["dag_loss"].backward()
+    weighted.backward()
     generator = policy.actor.generator
     assert generator.rank.weight.grad.abs().sum() > 0
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in (generator.score.weight, generator.left.weight))
     # a mean over teams: whole-team halves of the batch average to the whole
     halves = []
     for part in (obs[:4], obs[4:]):
-        policy.evaluate_actions_normalized(part, actions[:4], 4)
-        halves.append(policy.auxiliary_loss().detach())
+        halves.append(policy.evaluate_actions_normalized(part, actions[:4], 4).auxiliary_losses["dag_loss"].detach())
     th.testing.assert_close((halves[0] + halves[1]) / 2, losses["dag_loss"].detach())
-    # rollouts (no gradients) compute none
+    # rollouts (no gradients) compute none; a zero weight computes none either
     with th.no_grad():
-        policy.evaluate_actions_normalized(obs, actions, 4)
-    assert policy.auxiliary_loss() is None
+        assert policy.evaluate_actions_normalized(obs, actions, 4).auxiliary_losses == {}
+    policy.actor.depth_coef = 0.0
+    assert set(policy.evaluate_actions_normalized(obs, actions, 4).auxiliary_losses) == {"dag_loss"}
 
 
 # ---------------------------------------------------------------- the trainer
@@ -375,10 +375,11 @@ def test_trainer_keeps_whole_teams_and_chunks_give_the_same_gradient() -> None:
     batch = batches[0]
     advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
     grads = []
+    weights = model.loss_weights()
     for chunk in (8, 4):
         model.policy.zero_grad()
         for start in range(0, 8, chunk):
-            losses = mappo_losses(model, batch, slice(start, start + chunk), advantages, 0.2, 0.2, 4)
+            losses = model.chunk_losses(batch, slice(start, start + chunk), advantages, weights, 0.2, 0.2, 4)
             (losses["loss"] * chunk / 8).backward()
         assert losses["dag_loss"] > 0
         grads.append({n: p.grad.clone() for n, p in model.policy.named_parameters() if p.grad is not None})

@@ -31,9 +31,9 @@ def _model(venv, **kwargs):
 def _outputs(policy, obs):
     """Actor mean, value, log-std and both partition losses of one forward with gradients."""
     layout = policy.layout
-    mean = policy.actor(obs[:, layout.actor_slice])
-    value = policy.critic(obs[:, layout.critic_slice])
-    return mean, value, policy.log_std.clone(), policy.actor.last_auxiliary_loss, policy.critic.last_auxiliary_loss
+    mean, actor_losses = policy.actor.forward_with_losses(obs[:, layout.actor_slice])
+    value, critic_losses = policy.critic.forward_with_losses(obs[:, layout.critic_slice])
+    return mean, value, policy.log_std.clone(), actor_losses["partition_loss"], critic_losses["partition_loss"]
 
 
 def _check_symmetry(policy, obs, q, t, rtol):

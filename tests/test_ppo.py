@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -257,3 +258,34 @@ def test_learns_rendezvous() -> None:
     trained = team_return(model)
     assert trained > 0.5 * random_return, (trained, random_return)
     assert trained > initial_return + 100, (trained, initial_return)
+
+
+def test_loss_is_the_sum_of_its_terms_with_the_weights_of_loss_weights() -> None:
+    model = make_model(policy=OtherAuxPolicy, ent_coef=0.3, vf_coef=0.7, partition_coef=5.0)
+    collect(model)
+    weights = model.loss_weights()
+    assert dict(weights.auxiliary) == {"partition_loss": 5.0, "consistency_loss": OtherAuxPolicy.aux_weight}
+    assert (weights.ent_coef, weights.vf_coef, weights.imitation_coef) == (0.3, 0.7, 0.0)
+    batch = next(model.rollout_buffer.get(None))
+    losses = model.chunk_losses(batch, slice(0, 40), batch.advantages, weights, 0.2, 0.2, None)
+    expected = (losses["policy_gradient_loss"] + 0.3 * losses["entropy_loss"] + 0.7 * losses["value_loss"]
+                + OtherAuxPolicy.aux_weight * losses["consistency_loss"])
+    th.testing.assert_close(losses["loss"], expected)
+    # one home, frozen: neither a weight nor the auxiliary table can be changed in place
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        weights.vf_coef = 1.0  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        weights.auxiliary["partition_loss"] = 0.0  # type: ignore[index]
+    # a loss the weights do not name is an error that names it, not a silent weight of 1
+    unnamed = dataclasses.replace(weights, auxiliary={"partition_loss": 5.0})
+    with pytest.raises(KeyError, match="consistency_loss"):
+        model.chunk_losses(batch, slice(0, 40), batch.advantages, unnamed, 0.2, 0.2, None)
+
+
+def test_the_policy_keeps_no_state_of_a_forward_pass() -> None:
+    model = make_model(policy=AuxPolicy)
+    collect(model)
+    model.train()
+    state = vars(model.policy)
+    assert not [name for name in state if name.startswith("last_")]
+    assert not [name for module in model.policy.modules() for name in vars(module) if name.startswith("last_")]

@@ -86,7 +86,7 @@ def test_the_gradient_path_stays_eager(task: str) -> None:
     mean = policy._mean_actions(obs)
     mean.square().sum().backward()
     grads = [p.grad.clone() for p in policy.actor.parameters()]
-    assert policy.actor.last_auxiliary_loss is not None
+    assert "partition_loss" in policy.evaluate_actions_normalized(obs, mean.detach()).auxiliary_losses
     policy.zero_grad()
     policy.actor(obs[:, policy.layout.actor_slice]).square().sum().backward()
     for got, expected in zip(grads, (p.grad for p in policy.actor.parameters())):

@@ -70,9 +70,9 @@ def test_team_gradients_equal_row_gradients(policy) -> None:
     for team_size in (None, 4):
         model.policy.critic.zero_grad()
         critic = model.policy.critic
-        values = critic(obs[:, venv.layout.critic_slice], team_size)  # SB3 would cast the rows to float32
+        values, losses = critic.forward_with_losses(obs[:, venv.layout.critic_slice], team_size)  # SB3: float32
         loss = (values.flatten() * torch.linspace(-1, 1, len(obs)).double()).sum()
-        aux = critic.last_auxiliary_loss
+        aux = losses.get("partition_loss")
         assert (aux is not None) == (policy == "HEPNPolicy")
         (loss if aux is None else loss + aux).backward()
         grads.append({n: p.grad.clone() for n, p in model.policy.critic.named_parameters() if p.grad is not None})

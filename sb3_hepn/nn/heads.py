@@ -5,16 +5,16 @@ Every graph policy's actor and critic is a :class:`GraphHead`. A head reads one 
 node 0 the ego at the origin), masks absent nodes (:func:`~sb3_hepn.nn.egn.mask_graph`: an agent
 outside the visual range has exactly no influence) and reads its network out at node 0
 (:meth:`GraphHead.forward`), or at the first R nodes of given graphs (:meth:`GraphHead.node_values`,
-for :class:`~sb3_hepn.policies.team_critic.TeamCritic`). Subclasses implement :meth:`GraphHead.node_outputs`.
+for :class:`~sb3_hepn.policies.team_critic.TeamCritic`). Subclasses implement :meth:`GraphHead.node_outputs`,
+and a head with an auxiliary loss :meth:`GraphHead.node_outputs_and_losses`; the ``..._and_losses``
+variants return ``(outputs, {name: unweighted loss})``, the plain ones the outputs alone.
 
-- :class:`HEPNHead`: HEPN (:class:`~sb3_hepn.nn.hepn.HEPN`); sets the partition loss;
+- :class:`HEPNHead`: HEPN (:class:`~sb3_hepn.nn.hepn.HEPN`); its loss is the partition loss;
 - :class:`EGNNHead`: flat EGN layers with an equivariant readout (HEPN without the hierarchy);
 - :class:`GNNHead`: message passing on raw coordinates (not equivariant).
 """
 
 from __future__ import annotations
-
-from typing import ClassVar
 
 import torch as th
 from torch import Tensor, nn
@@ -59,16 +59,12 @@ class GraphHead(nn.Module):
         :class:`~sb3_hepn.policies.team_critic.TeamCritic`), whose node features differ
     """
 
-    #: name under which :class:`~sb3_hepn.policies.base.MAPPOPolicy` reports ``last_auxiliary_loss``
-    auxiliary_loss_name: ClassVar[str] = "auxiliary_loss"
-
     def __init__(self, layout: GraphLayout, out: str, use_sin: bool = False, team: bool = False) -> None:
         super().__init__()
         if out not in OUTS:
             raise ValueError(f"out must be one of {OUTS}, got {out!r}")
         self.layout, self.out, self.use_sin = layout, out, use_sin
         self.in_dim = node_feature_dim(layout, use_sin, team)
-        self.last_auxiliary_loss: Tensor | None = None
         #: bound the action mean's norm with :func:`radial_squash` (``None``: unbounded)
         self.mean_radius: float | None = None
 
@@ -76,19 +72,36 @@ class GraphHead(nn.Module):
         """``(B, R, out_dim)``: the outputs at the first ``R = n_readout`` nodes of a masked graph."""
         raise NotImplementedError
 
+    def node_outputs_and_losses(self, graph: Graph, n_readout: int) -> tuple[Tensor, dict[str, Tensor]]:
+        """:meth:`node_outputs` and the head's auxiliary losses (none by default)."""
+        return self.node_outputs(graph, n_readout), {}
+
+    def forward_with_losses(self, part: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(B, layout.size) -> (B, out_dim)``: the action mean or the normalised value at the
+        ego, and the auxiliary losses of this pass."""
+        out, losses = self.node_values_and_losses(observation_to_graph(part, self.layout, self.use_sin), 1)
+        out = out[:, 0]
+        if self.mean_radius is not None and self.out == "action":
+            out = radial_squash(out, self.mean_radius)
+        return out, losses
+
     def forward(self, part: Tensor) -> Tensor:
-        """``(B, layout.size) -> (B, out_dim)``: the action mean or the normalised value at the ego."""
-        out = self.node_values(observation_to_graph(part, self.layout, self.use_sin), 1)[:, 0]
-        return out if self.mean_radius is None or self.out != "action" else radial_squash(out, self.mean_radius)
+        """:meth:`forward_with_losses` without the losses."""
+        return self.forward_with_losses(part)[0]
+
+    def node_values_and_losses(self, graph: Graph, n_readout: int) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(B, n_readout, out_dim)``: the outputs at the first ``n_readout`` nodes of ``graph``,
+        and the auxiliary losses."""
+        return self.node_outputs_and_losses(mask_graph(graph), n_readout)
 
     def node_values(self, graph: Graph, n_readout: int) -> Tensor:
-        """``(B, n_readout, out_dim)``: the outputs at the first ``n_readout`` nodes of ``graph``."""
-        return self.node_outputs(mask_graph(graph), n_readout)
+        """:meth:`node_values_and_losses` without the losses."""
+        return self.node_values_and_losses(graph, n_readout)[0]
 
 
 class HEPNHead(GraphHead):
-    """HEPN on one graph part; ``last_auxiliary_loss`` is its partition loss (Eq. 11), computed
-    only while gradients are enabled (training, not rollouts).
+    """HEPN on one graph part; its auxiliary loss is the partition loss (Eq. 11, ``"partition_loss"``),
+    computed only while gradients are enabled (training, not rollouts).
 
     :param layout: the graph part this head reads
     :param out: ``"action"`` (Eq. 17) or ``"value"`` (``phi_V``)
@@ -97,17 +110,18 @@ class HEPNHead(GraphHead):
     :param hepn_kwargs: the arguments of :class:`~sb3_hepn.nn.hepn.HEPN` after ``node_in_dim``
     """
 
-    auxiliary_loss_name = "partition_loss"
-
     def __init__(self, layout: GraphLayout, out: str, use_sin: bool = False, team: bool = False,
                  **hepn_kwargs) -> None:
         super().__init__(layout, out, use_sin, team)
         self.network = HEPN(self.in_dim, out=out, **hepn_kwargs)
 
-    def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:
+    def node_outputs_and_losses(self, graph: Graph, n_readout: int) -> tuple[Tensor, dict[str, Tensor]]:
         out = self.network(*graph, readout_nodes=n_readout)
-        self.last_auxiliary_loss = out.partition_loss
-        return out.node_action if self.out == "action" else out.node_value
+        losses = {} if out.partition_loss is None else {"partition_loss": out.partition_loss}
+        return (out.node_action if self.out == "action" else out.node_value), losses
+
+    def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:
+        return self.node_outputs_and_losses(graph, n_readout)[0]
 
 
 class EGNNHead(GraphHead):

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import inspect
 import warnings
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch as th
@@ -30,7 +30,38 @@ from torch import nn
 from envs.layout import ObservationLayout
 from sb3_hepn.policies.value_norm import ValueNorm
 
-__all__ = ["MAPPOPolicy"]
+__all__ = ["MAPPOPolicy", "PolicyEvaluation", "outputs_and_losses"]
+
+#: auxiliary losses of one forward pass by name: unweighted scalars, each a mean over the rows
+AuxiliaryLosses = dict[str, th.Tensor]
+
+
+class PolicyEvaluation(NamedTuple):
+    """What one training forward pass of :meth:`MAPPOPolicy.evaluate_actions_normalized` gives the loss."""
+
+    values: th.Tensor  #: ``(B, 1)`` the critic's normalised values
+    log_prob: th.Tensor  #: ``(B,)`` log-likelihoods of the actions
+    entropy: th.Tensor | None  #: ``(B,)`` entropies (``None``: not available in closed form)
+    mean_actions: th.Tensor  #: ``(B, action_dim)`` the Gaussian means (the imitation term's input)
+    auxiliary_losses: AuxiliaryLosses  #: unweighted; the trainer weights each by name
+
+
+def outputs_and_losses(module: nn.Module, *args: Any, **kwargs: Any) -> tuple[th.Tensor, AuxiliaryLosses]:
+    """``module``'s output and auxiliary losses: ``module.forward_with_losses(...)`` where the
+    module has one, else ``(module(...), {})``."""
+    forward_with_losses = getattr(module, "forward_with_losses", None)
+    if forward_with_losses is None:
+        return module(*args, **kwargs), {}
+    return forward_with_losses(*args, **kwargs)
+
+
+def merge_losses(*parts: AuxiliaryLosses) -> AuxiliaryLosses:
+    """Auxiliary losses of several modules, summed by name (an actor's and a critic's partition loss)."""
+    merged: AuxiliaryLosses = {}
+    for losses in parts:
+        for name, loss in losses.items():
+            merged[name] = loss if name not in merged else merged[name] + loss
+    return merged
 
 
 class MAPPOPolicy(ActorCriticPolicy):
@@ -48,13 +79,14 @@ class MAPPOPolicy(ActorCriticPolicy):
       attributes **of the same name** before calling ``super().__init__()``;
       :meth:`_get_constructor_parameters` collects them from the subclasses' signatures, so
       that ``HEPNPPO.load`` rebuilds the policy.
-    - **Auxiliary losses.** In a forward pass, the actor and/or the critic may set
-      ``last_auxiliary_loss`` to a scalar, a **mean over the batch rows** (so that gradient
-      chunking stays exact), reported under the module's ``auxiliary_loss_name`` (default
-      ``"auxiliary_loss"``). :meth:`auxiliary_losses` collects them by name; the trainer
-      weights ``"partition_loss"`` by ``partition_coef`` and every other one by 1. They are
-      cleared before each :meth:`evaluate_actions_normalized`; a module may skip computing
-      one when gradients are disabled (rollouts).
+    - **Auxiliary losses.** The actor and/or the critic may define
+      ``forward_with_losses(part, ...) -> (output, {name: loss})`` beside ``forward``: each loss
+      an *unweighted* scalar, a **mean over the batch rows** (so that gradient chunking stays
+      exact). :meth:`evaluate_actions_normalized` returns them in its
+      :class:`PolicyEvaluation`; the trainer weights each by name (``LossWeights`` of
+      :mod:`sb3_hepn.ppo.losses`). A policy names the weights of its own losses in
+      :meth:`auxiliary_loss_weights`; a module may skip a loss whose weight is 0, or when
+      gradients are disabled (rollouts).
 
     **Distribution.** A Gaussian with a state-independent, *isotropic* standard deviation: one
     ``log_std`` of shape ``(1,)`` for all action axes, so that the distribution is equivariant,
@@ -143,7 +175,6 @@ class MAPPOPolicy(ActorCriticPolicy):
         self.dist_kwargs = None
         self.action_dim = int(np.prod(action_space.shape))
         self.action_dist = DiagGaussianDistribution(self.action_dim)
-        self.last_mean_actions: th.Tensor | None = None  # set by evaluate_actions_normalized
         self._build(lr_schedule)
 
     # ------------------------------------------------------------------ construction
@@ -260,8 +291,6 @@ class MAPPOPolicy(ActorCriticPolicy):
                 warnings.simplefilter("ignore", th.jit.TracerWarning)
                 warnings.filterwarnings("ignore", r".*torch\.jit\.trace", DeprecationWarning)
                 traced = self._actor_traces[key] = th.jit.trace(self.actor, part, check_trace=False)
-        if getattr(self.actor, "last_auxiliary_loss", None) is not None:
-            self.actor.last_auxiliary_loss = None  # as the module itself leaves it without gradients
         return traced(part)
 
     def _apply(self, fn, *args, **kwargs):
@@ -269,8 +298,12 @@ class MAPPOPolicy(ActorCriticPolicy):
         return super()._apply(fn, *args, **kwargs)
 
     def __getstate__(self) -> dict[str, Any]:
-        # traces are a cache, the last means belong to one forward pass: neither is pickled
-        return {**super().__getstate__(), "_actor_traces": {}, "last_mean_actions": None}
+        # traces are a cache: not pickled
+        return {**super().__getstate__(), "_actor_traces": {}}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state.pop("last_mean_actions", None)  # kept on the policy by 0.1.0
+        super().__setstate__(state)
 
     def _features(self, obs: PyTorchObs) -> th.Tensor:
         return self.extract_features(obs, self.features_extractor)  # type: ignore[return-value]
@@ -300,36 +333,29 @@ class MAPPOPolicy(ActorCriticPolicy):
         return self.critic_team_size
 
     def _normalized_values(self, features: th.Tensor, team_size: int | None = None) -> th.Tensor:
+        return self._normalized_values_and_losses(features, team_size)[0]
+
+    def _normalized_values_and_losses(self, features: th.Tensor, team_size: int | None = None
+                                      ) -> tuple[th.Tensor, AuxiliaryLosses]:
         part = features[:, self._critic_slice]
         if team_size is None:
-            values = self.critic(part)
+            values, losses = outputs_and_losses(self.critic, part)
         elif self.critic_team_size is None:
             raise ValueError(f"team_size={team_size}: the critic of {type(self).__name__} evaluates rows one by one")
         else:
-            values = self.critic(part, team_size=team_size)
+            values, losses = outputs_and_losses(self.critic, part, team_size=team_size)
         if values.shape != (features.shape[0], 1):
             raise ValueError(f"the critic must return (B, 1) values, got {tuple(values.shape)}")
-        return values
+        return values, losses
 
     def _distribution(self, mean_actions: th.Tensor) -> DiagGaussianDistribution:
         # log_std has shape (1,): it broadcasts over every action axis (isotropic std)
         return self.action_dist.proba_distribution(mean_actions, self.log_std)
 
-    def auxiliary_losses(self) -> dict[str, th.Tensor]:
-        """The ``last_auxiliary_loss`` that the actor and the critic set in their latest forward,
-        summed by ``auxiliary_loss_name`` (modules that set none are left out)."""
-        losses: dict[str, th.Tensor] = {}
-        for module in (self.actor, self.critic):
-            loss = getattr(module, "last_auxiliary_loss", None)
-            if loss is not None:
-                name = getattr(module, "auxiliary_loss_name", "auxiliary_loss")
-                losses[name] = loss if name not in losses else losses[name] + loss
-        return losses
-
-    def auxiliary_loss(self) -> th.Tensor | None:
-        """The sum of :meth:`auxiliary_losses` (``None`` when there is none)."""
-        losses = list(self.auxiliary_losses().values())
-        return None if not losses else sum(losses[1:], losses[0])
+    def auxiliary_loss_weights(self) -> dict[str, float]:
+        """The weights of the auxiliary losses that this policy's own arguments set, by name
+        (e.g. ESP's ``consistency_coef``); the trainer adds its own (``partition_coef``)."""
+        return {}
 
     # ------------------------------------------------------------------ SB3 entry points
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
@@ -348,32 +374,29 @@ class MAPPOPolicy(ActorCriticPolicy):
 
     def evaluate_actions_normalized(
         self, obs: PyTorchObs, actions: th.Tensor, team_size: int | None = None
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
-        """Like :meth:`evaluate_actions`, with the critic's *normalised* values (the trainer's).
-
-        Clears every ``last_auxiliary_loss`` first, so that :meth:`auxiliary_losses` afterwards
-        refers to this forward pass, and keeps the action means in ``last_mean_actions`` (the
-        trainer's imitation term reads them).
+    ) -> PolicyEvaluation:
+        """Like :meth:`evaluate_actions`, with the critic's *normalised* values, the action means
+        and the auxiliary losses of this forward pass: everything the trainer's loss reads.
 
         :param obs: observation rows
         :param actions: actions to evaluate
         :param team_size: the rows come in whole teams of this many agents (row ``k * N + a``
             is agent ``a`` of team state ``k``), so a team critic evaluates one graph per team
             (see :attr:`critic_team_size`); ``None``: row by row
-        :return: normalised values ``(B, 1)``, log-likelihoods ``(B,)`` and entropies ``(B,)``
         """
-        for module in (self.actor, self.critic):
-            if getattr(module, "last_auxiliary_loss", None) is not None:
-                module.last_auxiliary_loss = None
         features = self._features(obs)
-        self.last_mean_actions = self._mean_actions(features)
-        distribution = self._distribution(self.last_mean_actions)
-        return self._normalized_values(features, team_size), distribution.log_prob(actions), distribution.entropy()
+        mean_actions, actor_losses = outputs_and_losses(self.actor, features[:, self._actor_slice])
+        if mean_actions.shape != (features.shape[0], self.action_dim):
+            raise ValueError(f"the actor must return (B, {self.action_dim}) means, got {tuple(mean_actions.shape)}")
+        values, critic_losses = self._normalized_values_and_losses(features, team_size)
+        distribution = self._distribution(mean_actions)
+        return PolicyEvaluation(values, distribution.log_prob(actions), distribution.entropy(), mean_actions,
+                                merge_losses(actor_losses, critic_losses))
 
     def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """De-normalised values, log-likelihoods and entropies of ``actions`` for observation rows ``obs``."""
-        values, log_prob, entropy = self.evaluate_actions_normalized(obs, actions)
-        return self.denormalize_values(values), log_prob, entropy
+        evaluation = self.evaluate_actions_normalized(obs, actions)
+        return self.denormalize_values(evaluation.values), evaluation.log_prob, evaluation.entropy
 
     def predict_local(
         self, observation: np.ndarray | dict[str, np.ndarray], deterministic: bool = True

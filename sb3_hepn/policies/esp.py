@@ -17,9 +17,11 @@ __all__ = ["ESPPolicy", "ESPActor", "ESPCritic"]
 
 
 class _ESPModule(nn.Module):
-    """An MLP on one graph part plus a consistency loss on a randomly transformed copy."""
+    """An MLP on one graph part plus a consistency loss on a randomly transformed copy.
 
-    auxiliary_loss_name = "consistency_loss"
+    ``coef`` only switches the loss on (> 0); the trainer weights it (``loss_name``'s weight)."""
+
+    loss_name: str
 
     def __init__(self, net: nn.Module, layout: GraphLayout, coef: float, translation_std: float,
                  reflections: bool) -> None:
@@ -27,7 +29,6 @@ class _ESPModule(nn.Module):
         self.net = net
         self.part_layout = ObservationLayout(actor=layout)  # a row holding this part only
         self.coef, self.translation_std, self.reflections = float(coef), float(translation_std), reflections
-        self.last_auxiliary_loss: Tensor | None = None
 
     def _transformed(self, part: Tensor) -> tuple[Tensor, Tensor]:
         batch = part.shape[0]
@@ -39,19 +40,24 @@ class _ESPModule(nn.Module):
         raise NotImplementedError
 
     def forward(self, part: Tensor) -> Tensor:
+        return self.net(part)
+
+    def forward_with_losses(self, part: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """The output and, with gradients enabled and ``coef > 0``, the unweighted consistency loss."""
         out = self.net(part)
-        self.last_auxiliary_loss = None
-        if self.coef > 0 and th.is_grad_enabled():
-            part_t, q = self._transformed(part)
-            self.last_auxiliary_loss = self.coef * self._consistency(out, self.net(part_t), q)
-        return out
+        if not (self.coef > 0 and th.is_grad_enabled()):
+            return out, {}
+        part_t, q = self._transformed(part)
+        return out, {self.loss_name: self._consistency(out, self.net(part_t), q)}
 
 
 class ESPActor(_ESPModule):
-    """ESP actor: ``mu(s)``; with gradients enabled also ``last_auxiliary_loss = coef *
+    """ESP actor: ``mu(s)``; with gradients enabled also ``consistency_loss =
     mean_rows ||mu(T s) - Q mu(s)||^2``, ``T s = Q s + t`` with one random ``Q`` in O(2)
     (rotations, and reflections if ``reflections``) and ``t`` per row. Gradients flow through
     both terms."""
+
+    loss_name = "consistency_loss"
 
     def _consistency(self, out: Tensor, out_t: Tensor, q: Tensor) -> Tensor:
         return (out_t - th.einsum("bij,bj->bi", q, out)).pow(2).sum(-1).mean()
@@ -59,7 +65,9 @@ class ESPActor(_ESPModule):
 
 class ESPCritic(_ESPModule):
     """ESP critic: ``V(s)``; with gradients enabled also
-    ``last_auxiliary_loss = coef * mean_rows (V(T s) - V(s))^2`` (normalised value units)."""
+    ``value_consistency_loss = mean_rows (V(T s) - V(s))^2`` (normalised value units)."""
+
+    loss_name = "value_consistency_loss"
 
     def _consistency(self, out: Tensor, out_t: Tensor, q: Tensor) -> Tensor:
         return (out_t - out).pow(2).sum(-1).mean()
@@ -72,10 +80,11 @@ class ESPPolicy(MAPPOMlpPolicy):
     In each forward pass with gradients enabled (the trainer's), the actor also evaluates a
     randomly rotated/reflected and translated copy ``T s`` of its observation (one random
     transformation per row, :func:`~sb3_hepn.common.symmetry.transform_observation`); its
-    ``consistency_loss`` is ``consistency_coef * mean ||mu(T s) - Q mu(s)||^2`` plus the
-    critic's ``value_consistency_coef * mean (V(T s) - V(s))^2``, added to the PPO loss as it
-    is (``partition_coef`` does not scale it). Rollouts (no gradients) cost nothing extra. The
-    augmented copies enter the consistency terms only; PPO's losses use the real data.
+    ``consistency_loss`` is ``mean ||mu(T s) - Q mu(s)||^2`` and the critic's
+    ``value_consistency_loss`` is ``mean (V(T s) - V(s))^2``, weighted in the PPO loss by
+    ``consistency_coef`` and ``value_consistency_coef`` (:meth:`auxiliary_loss_weights`).
+    Rollouts (no gradients) cost nothing extra. The augmented copies enter the consistency
+    terms only; PPO's losses use the real data.
 
     :param observation_space: a 1-D ``Box`` of length ``layout.size``
     :param action_space: a 2-D ``Box`` (planar velocity)
@@ -119,3 +128,6 @@ class ESPPolicy(MAPPOMlpPolicy):
         augment = (self.translation_std, self.reflections)
         return (ESPActor(actor_net, self.layout.actor, self.consistency_coef, *augment),
                 ESPCritic(critic_net, critic_layout, self.value_consistency_coef, *augment))
+
+    def auxiliary_loss_weights(self) -> dict[str, float]:
+        return {"consistency_loss": self.consistency_coef, "value_consistency_loss": self.value_consistency_coef}

@@ -20,7 +20,7 @@ here and every adaptation to our continuous velocity actions and to CTDE; in sho
 - the generator learns from the PPO loss through a straight-through estimator on the drawn
   edges, and its order from the constraints on ``P~ = stopgrad(q) sigmoid((r_i - r_j) / 0.1)``:
   ``dag_coef * (tr(e^{P~ o P~}) - N)`` (NOTEARS) plus ``depth_coef * sum(P~^D) / N`` (chains
-  longer than the depth bound), reported as ``dag_loss``.
+  longer than the depth bound), reported as ``dag_loss`` and ``depth_loss``.
 
 The critic is MAPPO's MLP on the global part, row by row. Execution needs whole teams: the DAG
 is a function of all N local observations, and an agent needs its parents' actions
@@ -47,6 +47,7 @@ from sb3_hepn.nn.dag import (
     priority_order,
     state_uniforms,
 )
+from sb3_hepn.policies.base import PolicyEvaluation, merge_losses
 from sb3_hepn.policies.mlp import MAPPOMlpPolicy
 from sb3_hepn.policies.team_critic import check_team_rows, team_size_of
 
@@ -72,12 +73,10 @@ class GCSActor(nn.Module):
     :param message_dim: width of the generator decoder's pairwise layer
     :param n_layers: attention blocks of the generator's encoder
     :param max_depth: D, the most decision levels (agents on one chain of decisions)
-    :param dag_coef: weight of the DAGness loss ``tr(e^{P~ o P~}) - N``
-    :param depth_coef: weight of the depth loss ``sum(P~^D) / N``
+    :param dag_coef: the DAGness loss ``tr(e^{P~ o P~}) - N`` is computed when it is > 0
+    :param depth_coef: the depth loss ``sum(P~^D) / N`` is computed when it is > 0
     :param ortho_init: orthogonal initialisation of the action head (gain 0.01, as MAPPO's)
     """
-
-    auxiliary_loss_name = "dag_loss"
 
     def __init__(self, body: nn.Module, body_dim: int, layout: GraphLayout, action_space: spaces.Box,
                  hidden_dim: int = 64, message_dim: int = 16, n_layers: int = 2, max_depth: int = 3,
@@ -100,7 +99,6 @@ class GCSActor(nn.Module):
         # slot m of agent j's local view is agent others[j, m] (the other agents in index order)
         others = th.tensor([[m + (m >= j) for m in range(n - 1)] for j in range(n)], dtype=th.long).reshape(n, n - 1)
         self.register_buffer("select", nn.functional.one_hot(others, n).float(), persistent=False)  # (N, N-1, N)
-        self.last_auxiliary_loss: Tensor | None = None
 
     # ------------------------------------------------------------------ pieces
     def teams(self, local: Tensor) -> Tensor:
@@ -182,27 +180,28 @@ class GCSActor(nn.Module):
         """``(T * N, D)`` local rows of whole teams -> ``(T * N, A)`` means of the deterministic decision."""
         return self.decide(local)[1]
 
-    def conditional_means(self, local: Tensor, actions: Tensor) -> Tensor:
-        """Every row's mean given its parents' actions, in one pass (training).
+    def conditional_means(self, local: Tensor, actions: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Every row's mean given its parents' actions, in one pass (training), and the generator's losses.
 
-        The structure is the sampled one of the rollouts. With gradients enabled,
-        ``last_auxiliary_loss`` is ``dag_coef * mean h(P~) + depth_coef * mean sum(P~^D) / N`` over
-        the teams (each team has N rows: the mean over rows), with ``P~`` the soft adjacency with
-        ``q`` detached (:attr:`~sb3_hepn.nn.dag.GeneratorOutput.constrained`).
+        The structure is the sampled one of the rollouts. With gradients enabled, the losses are
+        ``dag_loss = mean h(P~)`` (if ``dag_coef > 0``) and ``depth_loss = mean sum(P~^D) / N`` (if
+        ``depth_coef > 0``), unweighted means over the teams (each team has N rows: the mean over
+        rows), with ``P~`` the soft adjacency with ``q`` detached
+        (:attr:`~sb3_hepn.nn.dag.GeneratorOutput.constrained`).
 
         :param local: ``(T * N, D)`` local rows of whole teams
         :param actions: ``(T * N, A)`` the actions taken (the parents' enter clipped)
-        :return: ``(T * N, A)`` means
+        :return: ``(T * N, A)`` means, and the losses by name
         """
         teams = self.teams(local)
         out, structure, _ = self.graph(teams, sample=True)
         means = self.means(self.body(teams), structure, actions.reshape(*teams.shape[:-1], -1))
-        self.last_auxiliary_loss = None
-        if th.is_grad_enabled() and (self.dag_coef > 0 or self.depth_coef > 0):
-            constrained = out.constrained
-            self.last_auxiliary_loss = (self.dag_coef * dagness(constrained).mean()
-                                        + self.depth_coef * depth_excess(constrained, self.max_depth).mean())
-        return means.reshape(local.shape[0], -1)
+        losses: dict[str, Tensor] = {}
+        if th.is_grad_enabled() and self.dag_coef > 0:
+            losses["dag_loss"] = dagness(out.constrained).mean()
+        if th.is_grad_enabled() and self.depth_coef > 0:
+            losses["depth_loss"] = depth_excess(out.constrained, self.max_depth).mean()
+        return means.reshape(local.shape[0], -1), losses
 
 
 def _check_int(name: str, value: Any, low: int = 1) -> None:
@@ -220,7 +219,8 @@ class GCSPolicy(MAPPOMlpPolicy):
     Rollouts sample the DAG and the actions level by level (:meth:`actions_and_log_prob`);
     each row's log-probability is its conditional given its parents' actions, and the team's
     sum is the joint one. ``predict(deterministic=True)`` is the deterministic decision.
-    The generator's constraints enter the loss as ``dag_loss`` with this policy's weights.
+    The generator's constraints enter the loss as ``dag_loss`` and ``depth_loss``, weighted by
+    ``dag_coef`` and ``depth_coef``.
 
     :param observation_space: a 1-D ``Box`` of length ``layout.size``
     :param action_space: a 1-D ``Box``
@@ -292,9 +292,13 @@ class GCSPolicy(MAPPOMlpPolicy):
         if self.layout.critic is not None:
             check_team_rows(features[:, self._critic_slice], self.layout.critic, self.team_size)
 
-    def _normalized_values(self, features: th.Tensor, team_size: int | None = None) -> th.Tensor:
+    def _normalized_values_and_losses(self, features: th.Tensor, team_size: int | None = None
+                                      ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         # the MLP critic reads each row alone: whole teams need nothing special
-        return super()._normalized_values(features, None)
+        return super()._normalized_values_and_losses(features, None)
+
+    def auxiliary_loss_weights(self) -> dict[str, float]:
+        return {"dag_loss": self.dag_coef, "depth_loss": self.depth_coef}
 
     # ------------------------------------------------------------------ SB3 entry points
     def actions_and_log_prob(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
@@ -314,22 +318,22 @@ class GCSPolicy(MAPPOMlpPolicy):
 
     def evaluate_actions_normalized(
         self, obs: PyTorchObs, actions: th.Tensor, team_size: int | None = None
-    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+    ) -> PolicyEvaluation:
         """Normalised values, and each row's conditional log-likelihood and entropy given the taken
-        actions of its parents (the rollout's DAG, drawn again from the team state).
+        actions of its parents (the rollout's DAG, drawn again from the team state), the
+        conditional means and the generator's losses.
 
         :param obs: observation rows of whole teams, in agent order
         :param actions: the actions taken
         :param team_size: ``None`` or N (the rows must be whole teams either way)
         """
-        for module in (self.actor, self.critic):
-            if getattr(module, "last_auxiliary_loss", None) is not None:
-                module.last_auxiliary_loss = None
         features = self._features(obs)
         self._check_rows(features, team_size)
-        self.last_mean_actions = self.actor.conditional_means(features[:, self._actor_slice], actions)
-        distribution = self._distribution(self.last_mean_actions)
-        return self._normalized_values(features), distribution.log_prob(actions), distribution.entropy()
+        means, actor_losses = self.actor.conditional_means(features[:, self._actor_slice], actions)
+        values, critic_losses = self._normalized_values_and_losses(features)
+        distribution = self._distribution(means)
+        return PolicyEvaluation(values, distribution.log_prob(actions), distribution.entropy(), means,
+                                merge_losses(actor_losses, critic_losses))
 
     def predict_local(
         self, observation: np.ndarray | dict[str, np.ndarray], deterministic: bool = True

@@ -62,7 +62,7 @@ class TeamCritic(nn.Module):
 
     :param network: a module with ``node_values(graph: Graph, n_readout: int) -> (B, R, 1)``,
         the values at the first ``n_readout`` nodes of each graph, permutation-equivariant
-        in the nodes; it may set ``last_auxiliary_loss`` (a mean over graphs)
+        in the nodes, and ``node_values_and_losses`` (the same with its auxiliary losses, means over graphs)
     :param layout: the global layout the critic reads
     """
 
@@ -72,24 +72,26 @@ class TeamCritic(nn.Module):
         self.team_size = team_size_of(layout)
         if set(layout.slot_types[: self.team_size - 1]) - {"agent"}:
             raise ValueError(f"the global layout must list the other agents first, got {layout.slot_types}")
-        self.last_auxiliary_loss: Tensor | None = None
 
     def graph(self, part: Tensor) -> Graph:
         """The team graph of each row (node 0: the row's own agent)."""
         return team_graph(part, self.layout)
 
-    def forward(self, part: Tensor, team_size: int | None = None) -> Tensor:
-        """``(B, layout.size) -> (B, 1)`` normalised values.
+    def forward_with_losses(self, part: Tensor, team_size: int | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """``(B, layout.size) -> (B, 1)`` normalised values, and the network's auxiliary losses.
 
         :param part: critic parts of the rows
         :param team_size: ``None``: one graph per row; N: the rows come in whole teams
             (checked), one graph per team
         """
         if team_size is None:
-            values = self.network.node_values(self.graph(part), 1)[:, 0]
-        else:
-            check_team_rows(part, self.layout, team_size)
-            values = self.network.node_values(self.graph(part[::team_size]), team_size).reshape(-1, 1)
-        self.last_auxiliary_loss = getattr(self.network, "last_auxiliary_loss", None)
-        return values
+            values, losses = self.network.node_values_and_losses(self.graph(part), 1)
+            return values[:, 0], losses
+        check_team_rows(part, self.layout, team_size)
+        values, losses = self.network.node_values_and_losses(self.graph(part[::team_size]), team_size)
+        return values.reshape(-1, 1), losses
+
+    def forward(self, part: Tensor, team_size: int | None = None) -> Tensor:
+        """:meth:`forward_with_losses` without the losses."""
+        return self.forward_with_losses(part, team_size)[0]
 

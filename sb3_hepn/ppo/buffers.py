@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -24,6 +24,10 @@ class TeamRolloutSamples(NamedTuple):
     returns: th.Tensor
     expert_actions: th.Tensor
 
+    def chunk(self, rows: slice) -> TeamRolloutSamples:
+        """The same samples at rows ``rows`` only."""
+        return TeamRolloutSamples(*(samples[rows] for samples in self))
+
 
 def whole_teams(rows: int, team_size: int | None) -> int:
     """``rows`` rounded down to whole teams of ``team_size`` (at least one team; ``None``: rows)."""
@@ -38,8 +42,8 @@ class TeamRolloutBuffer(RolloutBuffer):
       one and on the final observations of truncated episodes (:meth:`add_truncation`) in
       large batches. The critic does not change during a rollout, so these are the values that
       SB3 computes step by step, bootstrap at time limits included.
-    - **Expert labels.** :meth:`add_expert_actions` stores a scripted expert's command for the
-      rows about to be added (the targets of HEPNPPO's imitation term).
+    - **Expert labels.** :meth:`add` takes a scripted expert's commands for the rows it adds
+      (``expert_actions=``, as sb3-contrib's masks), the targets of HEPNPPO's imitation term.
     - **Whole-team minibatches.** With ``team_size``, :meth:`get` shuffles whole team states:
       each minibatch holds teams with their rows in agent order (row ``k * N + a`` is agent
       ``a`` of team ``k``), so a team critic evaluates one graph per team. Without it, the
@@ -53,9 +57,13 @@ class TeamRolloutBuffer(RolloutBuffer):
         self.truncations: list[tuple[int, int, np.ndarray]] = []  # (step, row, final observation)
         self.expert_actions = np.zeros_like(self.actions, dtype=np.float32)
 
-    def add_expert_actions(self, commands: np.ndarray) -> None:
-        """Store the expert's ``(n_envs, action_dim)`` commands for the step about to be added."""
-        self.expert_actions[self.pos] = np.asarray(commands, dtype=np.float32).reshape(self.expert_actions.shape[1:])
+    def add(self, *args: Any, expert_actions: np.ndarray | None = None, **kwargs: Any) -> None:
+        """SB3's ``RolloutBuffer.add``, plus the expert's ``(n_envs, action_dim)`` commands at these
+        rows (``None``: no expert, zeros)."""
+        if expert_actions is not None:
+            self.expert_actions[self.pos] = np.asarray(expert_actions, dtype=np.float32).reshape(
+                self.expert_actions.shape[1:])
+        super().add(*args, **kwargs)
 
     def add_truncation(self, row: int, final_observation: np.ndarray) -> None:
         """Record that row ``row``'s episode was truncated at the step about to be added.

@@ -1,4 +1,8 @@
-"""HEPNPPO: SB3's PPO turned into MAPPO (supplement Table 1) for parameter-sharing agents."""
+"""HEPNPPO: SB3's PPO turned into MAPPO (supplement Table 1) for parameter-sharing agents.
+
+Like sb3-contrib's ``MaskablePPO`` it subclasses ``OnPolicyAlgorithm`` and follows ``PPO`` where
+it can; every deviation is marked inline.
+"""
 
 from __future__ import annotations
 
@@ -24,18 +28,17 @@ from stable_baselines3.common.utils import (
     update_learning_rate,
 )
 from stable_baselines3.common.vec_env import VecEnv
-from stable_baselines3.ppo import PPO
 
 from sb3_hepn.common.callbacks import RolloutProgressBar
 from sb3_hepn.policies.base import MAPPOPolicy
-from sb3_hepn.ppo.buffers import TeamRolloutBuffer, whole_teams
-from sb3_hepn.ppo.losses import mappo_losses
+from sb3_hepn.ppo.buffers import TeamRolloutBuffer, TeamRolloutSamples, whole_teams
+from sb3_hepn.ppo.losses import LossWeights, mappo_losses
 from sb3_hepn.ppo.policies import POLICY_ALIASES
 
 SelfHEPNPPO = TypeVar("SelfHEPNPPO", bound="HEPNPPO")
 
 
-class HEPNPPO(PPO):
+class HEPNPPO(OnPolicyAlgorithm):
     """MAPPO with parameter sharing: PPO with separate actor and critic optimizers, value
     normalisation, a clipped Huber value loss and HEPN's partition loss.
 
@@ -90,8 +93,10 @@ class HEPNPPO(PPO):
     :param max_grad_norm: gradient clipping of the actor (and ``log_std``); ``None``: none
     :param critic_max_grad_norm: gradient clipping of the critic; ``None``: none
     :param huber_delta: delta of the Huber value loss; ``None``: squared error ``0.5 e**2``
-    :param partition_coef: weight of the policy's ``partition_loss`` (HEPN's Eq. 11); other
-        auxiliary losses (ESP's ``consistency_loss``) carry their own weights
+    :param partition_coef: weight of the policy's ``partition_loss`` (HEPN's Eq. 11); the
+        policy's own auxiliary losses (ESP's, GCS's) are weighted by its own arguments
+        (:meth:`~sb3_hepn.policies.base.MAPPOPolicy.auxiliary_loss_weights`); :meth:`loss_weights`
+        gathers every weight
     :param expert: a scripted expert that labels observation rows with its commands
         (:class:`~envs.scripted.ObservationExpert`); ``None``: no imitation term
     :param imitation_coef: weight of the imitation term ``||mean - expert command||^2`` (a float
@@ -152,10 +157,9 @@ class HEPNPPO(PPO):
             raise ValueError(
                 "pass the critic's learning rate as HEPNPPO(critic_learning_rate=...), not in policy_kwargs"
             )
-        # Deviation from PPO: PPO.__init__ insists on an integer batch size (None here means one
-        # minibatch), so go to OnPolicyAlgorithm directly and set PPO's attributes below.
-        OnPolicyAlgorithm.__init__(
-            self, policy, env, learning_rate=learning_rate, n_steps=n_steps, gamma=gamma, gae_lambda=gae_lambda,
+        # Deviation from PPO: batch_size=None means one minibatch (PPO insists on an integer)
+        super().__init__(
+            policy, env, learning_rate=learning_rate, n_steps=n_steps, gamma=gamma, gae_lambda=gae_lambda,
             ent_coef=ent_coef, vf_coef=vf_coef, max_grad_norm=max_grad_norm,  # type: ignore[arg-type]
             use_sde=False, sde_sample_freq=-1, rollout_buffer_class=rollout_buffer_class,
             rollout_buffer_kwargs=rollout_buffer_kwargs, stats_window_size=stats_window_size,
@@ -332,13 +336,14 @@ class HEPNPPO(PPO):
             if not callback.on_step():
                 return False
             self._update_info_buffer(infos, dones)
-            if self.expert is not None:  # Deviation: the expert's commands at the observed rows
-                rollout_buffer.add_expert_actions(self.expert(self._last_obs))
             for row in np.flatnonzero(dones):
                 final = infos[row].get("terminal_observation")
                 if final is not None and infos[row].get("TimeLimit.truncated", False):
                     rollout_buffer.add_truncation(row, final)
-            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, no_values, log_probs)
+            # Deviation: the expert's commands at the observed rows go into the buffer with them
+            expert_actions = None if self.expert is None else self.expert(self._last_obs)
+            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, no_values, log_probs,
+                               expert_actions=expert_actions)
             n_steps += 1
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
@@ -350,11 +355,39 @@ class HEPNPPO(PPO):
         return True
 
     # ------------------------------------------------------------------ update
+    def loss_weights(self) -> LossWeights:
+        """Every weight of the loss at the current progress: the algorithm's (entropy, value,
+        imitation, ``partition_coef``) and the policy's own auxiliary losses'."""
+        imitation_coef = 0.0
+        if self.expert is not None:
+            imitation_coef = self.imitation_coef(self._current_progress_remaining)  # type: ignore[operator]
+        auxiliary = {"partition_loss": self.partition_coef, **self.policy.auxiliary_loss_weights()}
+        return LossWeights(self.ent_coef, self.vf_coef, imitation_coef, auxiliary)
+
+    def chunk_losses(self, batch: TeamRolloutSamples, rows: slice, advantages: th.Tensor, weights: LossWeights,
+                     clip_range: float, clip_range_vf: float | None, team_size: int | None) -> dict[str, th.Tensor]:
+        """The named losses of rows ``rows`` of a minibatch (:func:`~sb3_hepn.ppo.losses.mappo_losses`).
+
+        :param batch: the minibatch
+        :param rows: the chunk of its rows to evaluate
+        :param advantages: the minibatch's (normalised) advantages
+        :param weights: every weight of the loss (:meth:`loss_weights`)
+        :param clip_range: PPO's clipping parameter
+        :param clip_range_vf: value clipping in normalised units (``None``: none)
+        :param team_size: the rows come in whole teams of this many agents (``None``: row by row)
+        """
+        chunk = batch.chunk(rows)
+        evaluation = self.policy.evaluate_actions_normalized(chunk.observations, chunk.actions, team_size)
+        # Deviation from PPO: old values are stored de-normalised (for GAE) and re-normalised here
+        chunk = chunk._replace(returns=self.policy.normalize_values(chunk.returns),
+                               old_values=self.policy.normalize_values(chunk.old_values))
+        return mappo_losses(evaluation, chunk, advantages[rows], weights, clip_range, clip_range_vf, self.huber_delta)
+
     def train(self) -> None:
         """Update the policy on the current rollout::
 
             loss = policy_loss + ent_coef * entropy_loss + vf_coef * value_loss
-                   + partition_coef * partition_loss + (other auxiliary losses)
+                   + sum_k weight_k * auxiliary_loss_k      (partition, consistency, DAG; loss_weights())
                    + imitation_coef * imitation_loss        (with an expert)
 
         Actor and critic share no parameters, so one backward pass gives both networks their
@@ -366,7 +399,7 @@ class HEPNPPO(PPO):
         clip_range_vf = None
         if self.clip_range_vf is not None:
             clip_range_vf = self.clip_range_vf(self._current_progress_remaining)  # type: ignore[operator]
-        imitation_coef = self.imitation_coef(self._current_progress_remaining)  # type: ignore[operator]
+        weights = self.loss_weights()
 
         buffer = self.rollout_buffer
         # Deviation from MAPPO: ValueNorm is updated once per update, not in every minibatch
@@ -393,8 +426,8 @@ class HEPNPPO(PPO):
                 stats: dict[str, float] = defaultdict(float)
                 for start in range(0, n_rows, chunk):
                     weight = min(chunk, n_rows - start) / n_rows
-                    losses = mappo_losses(self, batch, slice(start, start + chunk), advantages, clip_range,
-                                          clip_range_vf, team_size, imitation_coef if self.expert is not None else 0.0)
+                    losses = self.chunk_losses(batch, slice(start, start + chunk), advantages, weights, clip_range,
+                                               clip_range_vf, team_size)
                     (losses["loss"] * weight).backward()
                     for name, value in losses.items():
                         stats[name] += weight * float(value.item())
@@ -423,7 +456,7 @@ class HEPNPPO(PPO):
                 break
         self._log_update(logs, approx_kl_divs, clip_range, clip_range_vf)
         if self.expert is not None:
-            self.logger.record("train/imitation_coef", imitation_coef)
+            self.logger.record("train/imitation_coef", weights.imitation_coef)
 
     def _log_update(self, logs: dict[str, list[float]], last_kls: list[float], clip_range: float,
                     clip_range_vf: float | None) -> None:
