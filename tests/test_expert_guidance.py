@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch as th
 
 from envs.scripted import EXPERTS, ObservationExpert
 from sb3_hepn.ppo import HEPNPPO
-from sb3_hepn.ppo.losses import mappo_losses
 from sb3_hepn.run.config import ConfigError, default_config, load_config
 from sb3_hepn.run.models import build_model
 from tests.mappo_helpers import collect
@@ -71,8 +72,9 @@ def test_imitation_term_is_the_squared_distance_to_the_expert_and_pulls_the_mean
     batch = next(buffer.get(None, model._team_size()))
     advantages = batch.advantages
     everything = slice(0, len(advantages))
-    base = mappo_losses(model, batch, everything, advantages, 0.2, 0.2, None, 0.0)
-    guided = mappo_losses(model, batch, everything, advantages, 0.2, 0.2, None, 3.0)
+    weights = model.loss_weights()
+    base = model.chunk_losses(batch, everything, advantages, replace(weights, imitation_coef=0.0), 0.2, 0.2, None)
+    guided = model.chunk_losses(batch, everything, advantages, replace(weights, imitation_coef=3.0), 0.2, 0.2, None)
     mean = model.policy.get_distribution(batch.observations).distribution.mean
     distance = ((mean - batch.expert_actions) ** 2).sum(-1).mean()
     assert "imitation_loss" not in base

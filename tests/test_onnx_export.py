@@ -65,3 +65,28 @@ def test_export_clip_flag_clamps_to_the_action_box(tmp_path):
     finally:
         with th.no_grad():
             model.policy.actor[-1].weight.div_(30.0)
+
+
+@pytest.mark.parametrize("missing", ["onnx", "onnxruntime"])
+def test_export_without_the_export_extra_says_what_to_install(missing, tmp_path, monkeypatch, capsys):
+    from pathlib import Path
+
+    from sb3_hepn.deploy.onnx_export import onnx_session, optional_import
+    from sb3_hepn.run.cli import main
+
+    zip_path = tmp_path / "model.zip"
+    zip_path.write_bytes((Path(__file__).parent / "data" / "v0.1.0" / "MlpPolicy.zip").read_bytes())
+    monkeypatch.setitem(__import__("sys").modules, missing, None)  # as if not installed
+    assert main(["export", "--model", str(zip_path), "--onnx", str(tmp_path / "actor.onnx")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and missing in err and "pip install '.[export]'" in err, err
+    assert not (tmp_path / "actor.onnx").exists()
+    # the library says the same, naming the extra of its use (the robot side: deploy)
+    with pytest.raises(ModuleNotFoundError, match=r"sb3-hepn\[export\]"):
+        optional_import(missing, "export")
+    if missing == "onnxruntime":
+        with pytest.raises(ModuleNotFoundError, match=r"'\.\[deploy\]'"):
+            onnx_session(tmp_path / "actor.onnx")
+    # a module missing *inside* an installed package is not disguised as a missing extra
+    with pytest.raises(ModuleNotFoundError, match="no_such_module"):
+        optional_import("no_such_module.inner", "export")

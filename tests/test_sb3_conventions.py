@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
 
@@ -145,3 +146,27 @@ def test_progress_bar_counts_to_whole_rollouts() -> None:
     bar._on_training_end()
     model.learn(100, progress_bar=True)
     assert model.num_timesteps == 144
+
+
+def test_an_interrupted_learn_closes_its_progress_bar(monkeypatch) -> None:
+    bars = []
+    start = RolloutProgressBar._on_training_start
+
+    def record(self) -> None:
+        start(self)
+        bars.append(self.pbar)
+
+    monkeypatch.setattr(RolloutProgressBar, "_on_training_start", record)
+
+    class Interrupt(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.n_calls == 3:
+                raise KeyboardInterrupt
+            return True
+
+    model = _model(_venv())
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(1000, callback=Interrupt(), progress_bar=True)
+    assert len(bars) == 1 and bars[0].disable  # tqdm's mark of a closed bar
+    assert getattr(model, "_progress_bar", None) is None
+    assert "_progress_bar" in model._excluded_save_params()

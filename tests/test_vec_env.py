@@ -128,6 +128,13 @@ def test_attributes_methods_and_render_mode_under_vecmonitor():
     assert states[0].shape == (16,) and not np.allclose(states[0], states[1])
     venv.set_attr("prey_speed", 0.0, indices=[3])
     assert venv.get_attr("prey_speed") == [0.9] * 3 + [0.0] * 3
+    # it reaches the simulation (the base env), not a shadow on the critic's wrapper
+    copy = venv._copies([3])[0]
+    assert "prey_speed" not in vars(copy) and copy.unwrapped.prey_speed == 0.0
+    prey = [env.unwrapped.prey_position.copy() for env in venv._copies([0, 3])]
+    venv.step(np.zeros((venv.num_envs, 2), dtype=np.float32))
+    moved = [not np.allclose(env.unwrapped.prey_position, before) for env, before in zip(venv._copies([0, 3]), prey)]
+    assert moved == [True, False]
     frame = monitored.render()
     assert frame.shape == (400, 400, 3)
     assert len(venv.get_images()) == 6

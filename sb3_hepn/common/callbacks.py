@@ -24,6 +24,14 @@ class RolloutProgressBar(ProgressBarCallback):
         remaining = self.locals["total_timesteps"] - self.model.num_timesteps
         self.pbar = tqdm(total=-(-remaining // rollout) * rollout)
 
+    def close(self) -> None:
+        """Close the bar if it is open (what an interrupted ``learn`` needs: SB3 closes it only
+        at the end of training)."""
+        pbar = getattr(self, "pbar", None)
+        if pbar is not None:
+            pbar.close()  # a second close does nothing
+        self.pbar = None
+
 
 class EvalCallback(SB3EvalCallback):
     """SB3's ``EvalCallback`` that evaluates with :func:`sb3_hepn.evaluate_policy`: on a

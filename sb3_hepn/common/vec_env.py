@@ -18,12 +18,23 @@ from typing import Any
 import numpy as np
 import supersuit as ss
 from pettingzoo import ParallelEnv
+from pettingzoo.utils.wrappers import BaseParallelWrapper
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from envs import TASKS, make_parallel_env
 from envs.layout import ObservationLayout
 from sb3_hepn.common.wrappers import CentralisedCriticWrapper
+
+
+def _holder_of(env: ParallelEnv, name: str) -> ParallelEnv:
+    """The layer of a wrapped ``ParallelEnv`` that holds attribute ``name`` itself (outermost
+    first), else the base env: a wrapper's ``__getattr__`` reads through to the env it wraps,
+    so setting on the wrapper would only shadow the env's value."""
+    layer = env
+    while isinstance(layer, BaseParallelWrapper) and name not in vars(layer) and not hasattr(type(layer), name):
+        layer = layer.env
+    return layer
 
 
 class SwarmVecEnv(VecEnv):
@@ -123,8 +134,10 @@ class SwarmVecEnv(VecEnv):
         return [getattr(env, attr_name) for env in self._copies(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Set ``attr_name`` where each copy holds it: the outermost wrapper that has it as its
+        own, else the base env (gymnasium's ``set_wrapper_attr``, as SB3's ``DummyVecEnv`` does)."""
         for env in self._copies(indices):
-            setattr(env, attr_name, value)
+            setattr(_holder_of(env, attr_name), attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
         return [getattr(env, method_name)(*method_args, **method_kwargs) for env in self._copies(indices)]

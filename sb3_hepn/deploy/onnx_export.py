@@ -19,10 +19,12 @@ Only numpy and the numpy-only :mod:`envs` are imported at module level (the Cont
 
 from __future__ import annotations
 
+import importlib
 import json
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -177,8 +179,9 @@ def trace_to_onnx(policy: Any, graph: Any, inputs: tuple, path: Path, input_name
 
     :return: ``path``
     """
-    import onnx
     import torch as th
+
+    onnx = optional_import("onnx", "export")
 
     was_training, device = policy.training, policy.device
     policy.set_training_mode(False)
@@ -211,8 +214,26 @@ def trace_to_onnx(policy: Any, graph: Any, inputs: tuple, path: Path, input_name
     return path
 
 
-def onnx_session(path: str | Path):
-    import onnxruntime as ort
+def optional_import(module: str, extra: str) -> ModuleType:
+    """Import ``module`` of the optional dependencies ``extra``; missing, a one-line
+    ``ModuleNotFoundError`` that says what to install.
+
+    :param module: e.g. ``"onnx"``
+    :param extra: the extra that brings it: ``"export"`` (onnx, onnxruntime) or ``"deploy"`` (onnxruntime)
+    """
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name != module:
+            raise
+        raise ModuleNotFoundError(
+            f"{module} is not installed; ONNX {extra} needs the {extra!r} extra: pip install 'sb3-hepn[{extra}]' "
+            f"(from a checkout: pip install '.[{extra}]')", name=module) from None
+
+
+def onnx_session(path: str | Path, extra: str = "deploy"):
+    """An onnxruntime session of ``path`` on one CPU thread (``extra``: the extra named if onnxruntime is missing)."""
+    ort = optional_import("onnxruntime", extra)
 
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
@@ -253,7 +274,7 @@ def check_onnx(path: str | Path, policy: Any, n: int = 64, atol: float = 1e-5, r
         obs = env_observations(task, env_kwargs, n, seed)
     else:
         obs = synthetic_observations(layout, n, seed)
-    session = onnx_session(path)
+    session = onnx_session(path, "export")
     got = session.run(["action"], {"observation": obs})[0]
     want = torch_actor(policy)(obs)
     if json.loads(session.get_modelmeta().custom_metadata_map.get(META_PREFIX + "clipped", "false")):

@@ -251,7 +251,8 @@ class HEPNPPO(OnPolicyAlgorithm):
         if not isinstance(callback, BaseCallback):
             callback = ConvertCallback(callback)
         if progress_bar:
-            callback = CallbackList([callback, RolloutProgressBar()])
+            self._progress_bar = RolloutProgressBar()
+            callback = CallbackList([callback, self._progress_bar])
         callback.init_callback(self)
         return callback
 
@@ -271,6 +272,10 @@ class HEPNPPO(OnPolicyAlgorithm):
                     np.all(np.isinf(old.low)) and np.all(np.isinf(old.high)):
                 custom_objects["observation_space"] = space
         return super().load(path, env=env, device=device, custom_objects=custom_objects, **kwargs)
+
+    def _excluded_save_params(self) -> list[str]:
+        # Deviation: the progress bar of a running learn is not saved
+        return [*super()._excluded_save_params(), "_progress_bar"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         # Deviation: the critic's optimizer is saved too
@@ -482,6 +487,12 @@ class HEPNPPO(OnPolicyAlgorithm):
         self: SelfHEPNPPO, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
         tb_log_name: str = "HEPNPPO", reset_num_timesteps: bool = True, progress_bar: bool = False,
     ) -> SelfHEPNPPO:
-        return super().learn(total_timesteps=total_timesteps, callback=callback, log_interval=log_interval,
-                             tb_log_name=tb_log_name, reset_num_timesteps=reset_num_timesteps,
-                             progress_bar=progress_bar)
+        try:
+            return super().learn(total_timesteps=total_timesteps, callback=callback, log_interval=log_interval,
+                                 tb_log_name=tb_log_name, reset_num_timesteps=reset_num_timesteps,
+                                 progress_bar=progress_bar)
+        finally:
+            # Deviation: an interrupted learn (Ctrl-C, an exception) closes its progress bar too
+            bar, self._progress_bar = getattr(self, "_progress_bar", None), None
+            if bar is not None:
+                bar.close()

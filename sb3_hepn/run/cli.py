@@ -154,7 +154,7 @@ def cmd_eval(args) -> None:
 
 
 def cmd_export(args) -> None:
-    from sb3_hepn.deploy.onnx_export import check_onnx, export_actor_onnx, export_gcs_onnx
+    from sb3_hepn.deploy.onnx_export import check_onnx, export_actor_onnx, export_gcs_onnx, optional_import
     from sb3_hepn.policies.gcs import GCSPolicy
     from sb3_hepn.run.models import load_model
 
@@ -162,6 +162,11 @@ def cmd_export(args) -> None:
     if not model_path.is_file():
         raise UsageError(f"{model_path}: model not found")
     _check_output_file(args.onnx, "--onnx")
+    try:  # before any work: export writes with onnx and checks with onnxruntime
+        for module in ("onnx", "onnxruntime"):
+            optional_import(module, "export")
+    except ModuleNotFoundError as exc:
+        raise UsageError(str(exc)) from None
     model, run = load_model(model_path, safe=True)
     team_size = model.policy.team_size if isinstance(model.policy, GCSPolicy) else None
     if team_size:  # GCS decides for whole teams: the team decision in one graph
