@@ -15,7 +15,7 @@ MODEL ?=
 EPISODES ?= 20
 BENCH_ARGS ?= --workers 1  # e.g. --only-tasks pursuit --only-n-agents 4 (a part of the grid)
 
-.PHONY: install test lint train eval bench clean
+.PHONY: install test test-benchmarks lint format train eval bench clean
 
 install: $(STAMP)
 
@@ -26,11 +26,20 @@ $(STAMP): setup.cfg pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e '.[test,ray]'
 	touch $(STAMP)
 
+# the library's tests; the benchmark harness and the prototype C++ edge kernel (a 44 s build) are in test-benchmarks
 test: $(STAMP)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q --ignore=tests/benchmarks $(PYTEST_ARGS)
+
+test-benchmarks: $(STAMP)
+	$(PY) -m pytest -q tests/benchmarks $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+format: $(STAMP)
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
 
 train: $(STAMP)
 	$(PY) -m sb3_hepn train --task $(TASK) --algo $(ALGO) --seed $(SEED) $(if $(STEPS),--steps $(STEPS),) $(if $(PRESET),--preset $(PRESET),)

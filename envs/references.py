@@ -1,25 +1,14 @@
 """The old path of the scripted policies, the solver and the scoring (now :mod:`envs.scripted`,
 :mod:`envs.assignment` and :mod:`envs.scoring`): saved models and old imports name it."""
 
-from envs.assignment import _choices, balanced_assignment, hungarian
-from envs.scoring import normalised_score, run_episode, yardstick
-from envs.scripted import (
-    REFERENCES,
-    AssignAndGo,
-    Centroid,
-    Chase,
-    LocalAssignAndGo,
-    LocalCentroid,
-    NearestPool,
-    ReactiveAssignAndGo,
-    Reference,
-    UniformRandom,
-    _into_box,
-    _towards,
-)
+from envs import assignment, scoring, scripted
 
-__all__ = [
-    "REFERENCES", "AssignAndGo", "Centroid", "Chase", "LocalAssignAndGo", "LocalCentroid", "NearestPool",
-    "ReactiveAssignAndGo", "Reference", "UniformRandom", "_choices", "_into_box", "_towards", "balanced_assignment",
-    "hungarian", "normalised_score", "run_episode", "yardstick",
-]
+#: the names this module held, by their new home
+OLD_NAMES = {
+    assignment: ("_choices", "balanced_assignment", "hungarian"),
+    scoring: ("normalised_score", "run_episode", "yardstick"),
+    scripted: ("REFERENCES", "AssignAndGo", "Centroid", "Chase", "LocalAssignAndGo", "LocalCentroid", "NearestPool",
+               "ReactiveAssignAndGo", "Reference", "UniformRandom", "_into_box", "_towards"),
+}
+globals().update({name: getattr(home, name) for home, names in OLD_NAMES.items() for name in names})
+__all__ = [name for names in OLD_NAMES.values() for name in names]

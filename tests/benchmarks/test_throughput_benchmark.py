@@ -8,7 +8,7 @@ import pytest
 
 from benchmarks import throughput
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _table(text: str, header: str) -> list[list[str]]:

@@ -1,0 +1,1 @@
+"""Tests of the benchmark harness (grids, throughput, probes) and the prototype edge kernel: make test-benchmarks."""
