@@ -5,7 +5,7 @@
 # its low noise and no entropy bonus, the actor's learning rate and clip; each method keeps its own
 # partition loss (hepn: 1.0, hepn-nopart: none), so the ablation stays an ablation. `make bench`
 # resumes it after the reward-only grid. The budget is HEPN's shipped one: the MLP has not
-# plateaued there (README, "Resource Collection with the teacher": 0.86 to 0.93 at 1.2M).
+# plateaued there (docs/results.md, "Resource Collection with the teacher": 0.86 to 0.93 at 1.2M).
 defaults:
   n_agents: [4, 8]
   methods: [mlp, esp, gcs, gnn, egnn, hepn-nopart, hepn]

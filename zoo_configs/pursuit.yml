@@ -2,7 +2,7 @@
 # Every method trains with HEPNPPO's defaults, the supplement's Table 1 (MAPPO: 5 epochs, one
 # minibatch, lin_5e-4 for actor and critic, clip 0.2, clipped Huber value loss; docs/method.md,
 # "Training"), except the rollout: n_steps 50 instead of 200, four times as many updates for the
-# same samples (measured: benchmarks.probe, README "Defaults"); `--preset table1` gives Table 1
+# same samples (measured: benchmarks.probe, docs/results.md, "Defaults"); `--preset table1` gives Table 1
 # whole. A section states only what differs; `defaults` is what every method section below shares.
 # n_timesteps counts agent-steps (SB3 rows: env copies x agents x steps).
 pursuit_v0:

@@ -2,7 +2,7 @@
 # Every method trains with HEPNPPO's defaults, the supplement's Table 1 (MAPPO: 5 epochs, one
 # minibatch, lin_5e-4 for actor and critic, clip 0.2, clipped Huber value loss; docs/method.md,
 # "Training"), except the rollout: n_steps 50 instead of 200, four times as many updates for the
-# same samples (measured: benchmarks.probe, README "Defaults"); `--preset table1` gives Table 1
+# same samples (measured: benchmarks.probe, docs/results.md, "Defaults"); `--preset table1` gives Table 1
 # whole. A section states only what differs; `defaults` is what every method section below shares.
 # n_timesteps counts agent-steps (SB3 rows: env copies x agents x steps).
 rendezvous_v0:
@@ -12,7 +12,7 @@ rendezvous_v0:
     env_kwargs:
       n_agents: 4
       # every agent sees every other at the start (the start disc has radius 1): at 1.0 some start
-      # unseen by all, and no decentralised policy can gather them (README, "Defaults")
+      # unseen by all, and no decentralised policy can gather them (docs/results.md, "Defaults")
       visual_range: 2.0
     n_steps: 50                   # steps per rollout and update (Table 1: 200)
     gradient_chunk_size: 4096     # the same update, evaluated in chunks of rows: bounded memory

@@ -2,7 +2,7 @@
 # Every method trains with HEPNPPO's defaults, the supplement's Table 1 (MAPPO: 5 epochs, one
 # minibatch, lin_5e-4 for actor and critic, clip 0.2, clipped Huber value loss; docs/method.md,
 # "Training"), except the rollout: n_steps 50 instead of 200, four times as many updates for the
-# same samples (measured: benchmarks.probe, README "Defaults"); `--preset table1` gives Table 1
+# same samples (measured: benchmarks.probe, docs/results.md, "Defaults"); `--preset table1` gives Table 1
 # whole. A section states only what differs; `defaults` is what every method section below shares.
 # n_timesteps counts agent-steps (SB3 rows: env copies x agents x steps).
 resource_collection_v0:
@@ -15,7 +15,7 @@ resource_collection_v0:
     n_steps: 50                   # steps per rollout and update (Table 1: 200)
     gradient_chunk_size: 4096     # the same update, evaluated in chunks of rows: bounded memory
   # HEPNPolicy (hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters), guided by a scripted expert:
-  # from the team reward alone it stays at about half the reference's score (README, "Defaults").
+  # from the team reward alone it stays at about half the reference's score (docs/results.md, "Defaults").
   # The imitation term pulls the mean command towards the decentralised ReactiveAssignAndGo's at the
   # rollout's own observations (docs/method.md, "Expert guidance"), in its smooth form (it closes in
   # on its place at 3 x the offset per second, not within one step: a function a network can fit);
@@ -27,7 +27,7 @@ resource_collection_v0:
     learning_rate: lin_1e-3       # the actor's (Table 1: lin_5e-4)
     max_grad_norm: 1.0            # the actor's gradient clipping (HARL: 10)
     ent_coef: 0.0
-    partition_coef: 0.0           # the partition loss undoes the guided policy (README, "Defaults")
+    partition_coef: 0.0           # the partition loss undoes the guided policy (docs/results.md, "Defaults")
     policy_kwargs:
       log_std_init: -2.5
   hepn-nopart: {}                 # HEPN without the partition loss, from the reward alone (the ablation)

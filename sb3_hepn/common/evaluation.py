@@ -51,7 +51,7 @@ def evaluate(
     :param normalise: also play the task's scripted reference and uniformly random commands on the
         same episodes and report ``normalised_score = (R - R_random) / (R_reference - R_random)``
         (:mod:`envs.scoring`)
-    :return: team return mean/std and the mean of each task metric (see the README)
+    :return: team return mean/std and the mean of each task metric (docs/tasks.md)
     """
     kwargs = dict(env_kwargs or {})
     kwargs["render_mode"] = "rgb_array" if gif else None
