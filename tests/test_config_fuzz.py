@@ -14,8 +14,10 @@ import random
 
 import numpy as np
 import pytest
+import torch as th
 import yaml
 
+from sb3_hepn.policies.gcs import GCSPolicy
 from sb3_hepn.ppo import HEPNPPO
 from sb3_hepn.run.algos import ALGOS
 from sb3_hepn.run.cli import main
@@ -154,6 +156,33 @@ def test_generated_values_are_accepted_or_refused_in_one_line(tmp_path, seed) ->
             assert config.n_timesteps >= 1
 
 
+def _at_start(value) -> tuple:
+    """A setting at progress 1 and half way: a schedule's values (SB3 wraps a float clip range in one)."""
+    return (value(1.0), value(0.5)) if callable(value) else (value, value)
+
+
+def _check_acts(model) -> None:
+    """The model acts on its env's rows: finite deterministic actions inside the box, the same from the
+    local rows alone, finite means (the clipped means are the actions, except for GCS, whose evaluation
+    draws the DAG again), one finite value and log-likelihood per row."""
+    obs = model.env.reset()
+    rows, low, high = model.env.num_envs, model.action_space.low, model.action_space.high
+    actions, _ = model.predict(obs, deterministic=True)
+    assert actions.shape == (rows, 2) and np.isfinite(actions).all()
+    assert (low <= actions).all() and (actions <= high).all()
+    local = model.policy.predict_local(obs[:, model.policy.layout.actor_slice])
+    np.testing.assert_allclose(local, actions, atol=1e-6)
+    with th.no_grad():
+        evaluation = model.policy.evaluate_actions_normalized(model.policy.obs_to_tensor(obs)[0],
+                                                              th.as_tensor(actions))
+    means = evaluation.mean_actions.numpy()
+    assert means.shape == (rows, 2) and np.isfinite(means).all()
+    if not isinstance(model.policy, GCSPolicy):
+        np.testing.assert_allclose(actions, np.clip(means, low, high), atol=1e-5)
+    assert evaluation.values.shape == (rows, 1) and th.isfinite(evaluation.values).all()
+    assert evaluation.log_prob.shape == (rows,) and th.isfinite(evaluation.log_prob).all()
+
+
 def test_accepted_values_build_a_model(tmp_path) -> None:
     built = 0
     for algo, key, _, good, section in _cases(99, 200):
@@ -161,7 +190,14 @@ def test_accepted_values_build_a_model(tmp_path) -> None:
             continue
         config = load_config(_write(tmp_path, section, algo), "rendezvous", algo)
         model = build_model(config, seed=0)  # the constructors take what the schema accepts
-        assert model.policy is not None
+        # ... and use it: the method's policy, every setting of the file held by the model or its policy
+        assert type(model.policy) is ALGOS[algo].policy_class and model.env.num_envs == config.n_envs * 2
+        for name, value in config.algo_kwargs.items():
+            assert _at_start(getattr(model, name)) == pytest.approx(_at_start(value)), (algo, name)
+        assert model.policy_kwargs == {**config.policy_kwargs, "layout": model.env.layout}
+        if key in config.policy_kwargs:
+            assert getattr(model.policy, key) == config.policy_kwargs[key], (algo, key)
+        _check_acts(model)
         built += 1
         if built == 12:
             break

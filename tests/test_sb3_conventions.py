@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_policy
@@ -110,8 +111,40 @@ def test_vec_normalize_is_refused_for_symmetric_policies() -> None:
         with pytest.raises(ValueError, match="VecNormalize"):
             _model(VecNormalize(_venv()), policy) if policy != "ESPPolicy" else HEPNPPO(
                 policy, VecNormalize(_venv()), n_steps=8, policy_kwargs=dict(net_arch=[8]))
-    assert _model(VecNormalize(_venv(), norm_obs=False)).policy is not None  # rewards only: fine
-    assert _model(VecNormalize(_venv()), "MlpPolicy").policy is not None  # the MLP is not equivariant anyway
+    # rewards only: fine; the observations reach the policy as the env gives them
+    venv = VecNormalize(_venv(), norm_obs=False)
+    model = _model(venv)
+    assert model.policy.layout == venv.layout and model.get_vec_normalize_env() is venv
+    obs = venv.reset()
+    np.testing.assert_array_equal(obs, _venv().reset())
+    actions = _check_actions(model, obs)
+    np.testing.assert_allclose(model.policy.predict_local(obs[:, venv.layout.actor_slice]), actions, atol=1e-6)
+    _, rewards, _, _ = venv.step(actions)
+    scaled = venv.get_original_reward() / np.sqrt(venv.ret_rms.var + venv.epsilon)
+    np.testing.assert_allclose(rewards, np.clip(scaled, -venv.clip_reward, venv.clip_reward), rtol=1e-5)
+    # the MLP is not equivariant anyway: it acts on the normalised observations
+    venv = VecNormalize(_venv())
+    model = _model(venv, "MlpPolicy")
+    assert model.get_vec_normalize_env() is venv
+    obs = venv.reset()
+    assert not np.allclose(obs, venv.get_original_obs())
+    _check_actions(model, obs)
+
+
+def _check_actions(model: HEPNPPO, obs: np.ndarray) -> np.ndarray:
+    """The model's deterministic actions for ``obs``: one finite pair per row inside the action box,
+    the policy's Gaussian means clipped; the critic's values one finite number per row."""
+    actions, _ = model.predict(obs, deterministic=True)
+    low, high = model.action_space.low, model.action_space.high
+    assert actions.shape == (len(obs), 2) and np.isfinite(actions).all()
+    assert (low <= actions).all() and (actions <= high).all()
+    with th.no_grad():
+        rows = model.policy.obs_to_tensor(obs)[0]
+        means = model.policy.get_distribution(rows).distribution.mean.numpy()
+        values = model.policy.predict_values(rows)
+    np.testing.assert_allclose(actions, np.clip(means, low, high), atol=1e-6)
+    assert values.shape == (len(obs), 1) and th.isfinite(values).all()
+    return actions
 
 
 def test_predict_local_acts_from_plain_pettingzoo_observations() -> None:
