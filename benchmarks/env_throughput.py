@@ -93,16 +93,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
     args = parser.parse_args()
-    print(f"{'task':<20} {'N':>3} {'pettingzoo':>12} {'raw x1':>12} {'pz/raw':>7} "
-          f"{'vecenv x8':>12} {'raw x8':>12} {'vec/raw':>7}")
+    print(
+        f"{'task':<20} {'N':>3} {'pettingzoo':>12} {'raw x1':>12} {'pz/raw':>7} "
+        f"{'vecenv x8':>12} {'raw x8':>12} {'vec/raw':>7}"
+    )
     for task in TASKS:
         for n in (4, 16):
             pz = _rate(pettingzoo_step(task, n), n, args.seconds)
             raw1 = _rate(raw_numpy_step(n, 1), n, args.seconds)
             vec = _rate(vecenv_step(task, n), 8 * n, args.seconds)
             raw8 = _rate(raw_numpy_step(n, 8), 8 * n, args.seconds)
-            print(f"{task:<20} {n:>3} {pz:>12,.0f} {raw1:>12,.0f} {pz / raw1:>7.2f} "
-                  f"{vec:>12,.0f} {raw8:>12,.0f} {vec / raw8:>7.2f}")
+            print(
+                f"{task:<20} {n:>3} {pz:>12,.0f} {raw1:>12,.0f} {pz / raw1:>7.2f} "
+                f"{vec:>12,.0f} {raw8:>12,.0f} {vec / raw8:>7.2f}"
+            )
     print("agent-steps/s; raw = batched-numpy Rendezvous step without the PettingZoo/SuperSuit layers")
 
 

@@ -45,8 +45,12 @@ def build() -> tuple[Any, float]:
     path = os.environ.get("PATH", "")
     os.environ["PATH"] = os.pathsep.join(p for p in (path, sysconfig.get_path("scripts")) if p)
     try:
-        ext = load("sb3_hepn_fused_edges", [SOURCE], extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffast-math"],
-                   extra_ldflags=["-fopenmp"])
+        ext = load(
+            "sb3_hepn_fused_edges",
+            [SOURCE],
+            extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffast-math"],
+            extra_ldflags=["-fopenmp"],
+        )
     finally:
         os.environ["PATH"] = path
     return ext, time.perf_counter() - start
@@ -70,8 +74,9 @@ class FusedEdges(torch.autograd.Function):
         return (None, None, *grads)
 
 
-def fused_layer_forward(ext: Any, layer: EGNLayer, X: Tensor, H: Tensor, A: Tensor,
-                        mask: Tensor, free: bool = False) -> tuple[Tensor, Tensor]:
+def fused_layer_forward(
+    ext: Any, layer: EGNLayer, X: Tensor, H: Tensor, A: Tensor, mask: Tensor, free: bool = False
+) -> tuple[Tensor, Tensor]:
     """:meth:`EGNLayer.forward` with its edge block in the kernel (same inputs, same outputs).
 
     :param free: skip the edge block (zero updates: wrong outputs), which bounds what any edge
@@ -83,9 +88,20 @@ def fused_layer_forward(ext: Any, layer: EGNLayer, X: Tensor, H: Tensor, A: Tens
     if free:
         xupd, m_agg = torch.zeros_like(X), 0.0 * (a + b)
     else:
-        xupd, m_agg = FusedEdges.apply(ext, layer.eps, a, b, X, w, layer.w_e.weight, layer.phi_e[1].weight,
-                                       layer.phi_e[1].bias, layer.phi_x[0].weight, layer.phi_x[0].bias,
-                                       layer.phi_x[2].weight)
+        xupd, m_agg = FusedEdges.apply(
+            ext,
+            layer.eps,
+            a,
+            b,
+            X,
+            w,
+            layer.w_e.weight,
+            layer.phi_e[1].weight,
+            layer.phi_e[1].bias,
+            layer.phi_x[0].weight,
+            layer.phi_x[0].bias,
+            layer.phi_x[2].weight,
+        )
     H = torch.where(mask[..., None], H + layer.phi_h(torch.cat([H, m_agg], -1)), H)
     return X + xupd, H
 
@@ -93,8 +109,10 @@ def fused_layer_forward(ext: Any, layer: EGNLayer, X: Tensor, H: Tensor, A: Tens
 def _check_layer(layer: EGNLayer, X: Tensor) -> None:
     shape = (layer.phi_e[1].out_features, layer.phi_x[0].out_features, *X.shape[-2:])
     if shape != KERNEL_SHAPE:
-        raise ValueError(f"the kernel is compiled for (message_dim, coord_hidden_dim, channels, dimensions) = "
-                         f"{KERNEL_SHAPE}, got {shape}")
+        raise ValueError(
+            f"the kernel is compiled for (message_dim, coord_hidden_dim, channels, dimensions) = "
+            f"{KERNEL_SHAPE}, got {shape}"
+        )
 
 
 @contextlib.contextmanager
@@ -116,8 +134,9 @@ def fused_egn_layers(ext: Any, free: bool = False) -> Iterator[None]:
         EGNLayer.forward = eager  # type: ignore[method-assign]
 
 
-def _outputs_and_gradients(layer: EGNLayer, run: Callable, X: Tensor, H: Tensor, A: Tensor, mask: Tensor,
-                           seed: int) -> list[Tensor]:
+def _outputs_and_gradients(
+    layer: EGNLayer, run: Callable, X: Tensor, H: Tensor, A: Tensor, mask: Tensor, seed: int
+) -> list[Tensor]:
     leaves = [X, H, A, *layer.parameters()]
     for leaf in leaves:
         leaf.grad = None
@@ -175,6 +194,7 @@ def time_layer(ext: Any, n_nodes: int, rows: int = 2048, reps: int = 10) -> dict
         def go() -> None:
             x, h = run(X, H, A, mask)
             (x.sum() + h.sum()).backward()
+
         return go
 
     fused = step(functools.partial(fused_layer_forward, ext, layer))
@@ -197,8 +217,9 @@ def time_update(ext: Any, n_agents: int, edges: str, updates: int = 2) -> dict[s
     venv = make_vec_env("rendezvous", 4, dict(n_agents=n_agents), seed=0)
     rows = 200 * venv.num_envs
     with contextlib.nullcontext() if edges == "eager" else fused_egn_layers(ext, free=edges == "free"):
-        model = HEPNPPO("HEPNPolicy", venv, n_steps=200, gradient_chunk_size=2048, seed=0,
-                        policy_kwargs=dict(layout=venv.layout))
+        model = HEPNPPO(
+            "HEPNPolicy", venv, n_steps=200, gradient_chunk_size=2048, seed=0, policy_kwargs=dict(layout=venv.layout)
+        )
         model.learn(rows)
         start = time.perf_counter()
         model.learn(updates * rows, reset_num_timesteps=False)

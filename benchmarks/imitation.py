@@ -42,8 +42,9 @@ from envs.scripted import TEACHERS
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def play(env: Any, model: Any, expert: Any, beta: float, rng: np.random.Generator,
-         seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+def play(
+    env: Any, model: Any, expert: Any, beta: float, rng: np.random.Generator, seed: int
+) -> tuple[np.ndarray, np.ndarray, float]:
     """One episode of ``env`` (a :class:`~sb3_hepn.CentralisedCriticWrapper`): each step the expert's
     commands with probability ``beta``, else the policy's deterministic ones.
 
@@ -66,8 +67,9 @@ def play(env: Any, model: Any, expert: Any, beta: float, rng: np.random.Generato
     return np.concatenate(rows), np.concatenate(labels).astype(np.float32), total
 
 
-def fit(policy: Any, optimizer: Any, rows: np.ndarray, labels: np.ndarray, epochs: int, batch_size: int,
-        generator: Any) -> float:
+def fit(
+    policy: Any, optimizer: Any, rows: np.ndarray, labels: np.ndarray, epochs: int, batch_size: int, generator: Any
+) -> float:
     """``epochs`` passes of squared-error regression of the actor's mean onto ``labels``.
 
     :return: the mean squared error (summed over action axes) of the last pass
@@ -100,9 +102,22 @@ class FineTune:
     ent_coef: float = 0.0
 
 
-def imitate(task: str, algo: str, seed: int, overrides: dict[str, Any], iterations: int, episodes: int,
-            epochs: int, beta: float, lr: float, batch_size: int, eval_episodes: int, out: Path, name: str,
-            finetune: FineTune | None = None):
+def imitate(
+    task: str,
+    algo: str,
+    seed: int,
+    overrides: dict[str, Any],
+    iterations: int,
+    episodes: int,
+    epochs: int,
+    beta: float,
+    lr: float,
+    batch_size: int,
+    eval_episodes: int,
+    out: Path,
+    name: str,
+    finetune: FineTune | None = None,
+):
     """DAgger for ``iterations`` iterations on the shipped config with ``overrides`` (as
     ``benchmarks.probe`` takes them), then ``finetune``, appending one evaluation row per iteration
     (and per quarter of the fine-tuning) to ``out``; returns the model."""
@@ -138,9 +153,18 @@ def imitate(task: str, algo: str, seed: int, overrides: dict[str, Any], iteratio
         began = time.perf_counter()
         summary = evaluate(model, task, config.env_kwargs, episodes=eval_episodes, seed=50_000 + 100 * seed)
         evaluating += time.perf_counter() - began
-        row = {"name": name, "task": task, "algo": algo, "seed": seed, **fields, "overrides": overrides,
-               "train_seconds": round(seconds, 1), "epochs": epochs, "beta": beta,
-               **{k: v for k, v in summary.items() if isinstance(v, (int, float))}}
+        row = {
+            "name": name,
+            "task": task,
+            "algo": algo,
+            "seed": seed,
+            **fields,
+            "overrides": overrides,
+            "train_seconds": round(seconds, 1),
+            "epochs": epochs,
+            "beta": beta,
+            **{k: v for k, v in summary.items() if isinstance(v, (int, float))},
+        }
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
         print(json.dumps(row), flush=True)
@@ -152,15 +176,28 @@ def imitate(task: str, algo: str, seed: int, overrides: dict[str, Any], iteratio
             rows.append(visited)
             labels.append(commands)
         loss = fit(policy, optimizer, np.concatenate(rows), np.concatenate(labels), epochs, batch_size, generator)
-        record({"iteration": iteration, "final": iteration == iterations - 1 and not finetune.steps,
-                "agent_steps": int(sum(len(r) for r in rows)), "fit_mse": round(loss, 5)})
+        record(
+            {
+                "iteration": iteration,
+                "final": iteration == iterations - 1 and not finetune.steps,
+                "agent_steps": int(sum(len(r) for r in rows)),
+                "fit_mse": round(loss, 5),
+            }
+        )
     if finetune.steps:
         imitated = int(sum(len(r) for r in rows))
 
         def record_ppo() -> None:
             settings = {f"finetune_{key}": value for key, value in asdict(finetune).items()}
-            record({"iteration": "ppo", "final": model.num_timesteps >= finetune.steps, "agent_steps": imitated,
-                    "ppo_agent_steps": model.num_timesteps, **settings})
+            record(
+                {
+                    "iteration": "ppo",
+                    "final": model.num_timesteps >= finetune.steps,
+                    "agent_steps": imitated,
+                    "ppo_agent_steps": model.num_timesteps,
+                    **settings,
+                }
+            )
 
         finetune_ppo(model, finetune, record_ppo)
     return model
@@ -199,15 +236,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--iterations", type=int, default=8, help="DAgger iterations")
     parser.add_argument("--episodes", type=int, default=10, help="episodes played per iteration")
     parser.add_argument("--epochs", type=int, default=10, help="passes over all labels per iteration")
-    parser.add_argument("--beta", type=float, default=0.3, help="after the first iteration: the chance of "
-                        "following the scripted command at a step")
+    parser.add_argument(
+        "--beta",
+        type=float,
+        default=0.3,
+        help="after the first iteration: the chance of following the scripted command at a step",
+    )
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam's learning rate")
     parser.add_argument("--batch-size", type=int, default=2048, help="rows per minibatch")
     parser.add_argument("--eval-episodes", type=int, default=20, help="evaluation episodes per iteration")
     parser.add_argument("--finetune-steps", type=int, default=0, help="PPO agent-steps after imitation (0: none)")
     parser.add_argument("--finetune-lr", type=float, default=1e-4, help="the actor's peak learning rate in PPO")
-    parser.add_argument("--finetune-warmup", type=float, default=0.25, help="share of the PPO steps with the "
-                        "actor frozen (the critic learns)")
+    parser.add_argument(
+        "--finetune-warmup",
+        type=float,
+        default=0.25,
+        help="share of the PPO steps with the actor frozen (the critic learns)",
+    )
     parser.add_argument("--finetune-log-std", type=float, default=-1.0, help="log_std at the start of PPO")
     parser.add_argument("--finetune-ent-coef", type=float, default=0.0, help="entropy bonus in PPO")
     parser.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY:VALUE", help="config overrides")
@@ -224,8 +269,9 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--finetune-steps must be at least 0, --finetune-lr positive, --finetune-warmup in [0, 1)")
     if not -20.0 <= args.finetune_log_std <= 2.0 or not 0.0 <= args.finetune_ent_coef <= 1.0:
         parser.error("--finetune-log-std must be in [-20, 2] and --finetune-ent-coef in [0, 1]")
-    finetune = FineTune(args.finetune_steps, args.finetune_lr, args.finetune_warmup, args.finetune_log_std,
-                        args.finetune_ent_coef)
+    finetune = FineTune(
+        args.finetune_steps, args.finetune_lr, args.finetune_warmup, args.finetune_log_std, args.finetune_ent_coef
+    )
     overrides = cli_overrides(args.hyperparams, args.env_kwargs)
     out = Path(args.out)
     done = {(r["name"], r["task"], r["algo"], r["seed"]) for r in finished_rows(out)}
@@ -233,8 +279,22 @@ def main(argv: list[str] | None = None) -> None:
         if (args.name, args.task, args.algo, seed) in done:
             print(f"skip {args.name} {args.task} {args.algo} seed {seed}: done")
             continue
-        imitate(args.task, args.algo, seed, overrides, args.iterations, args.episodes, args.epochs, args.beta, args.lr,
-                args.batch_size, args.eval_episodes, out, args.name, finetune)
+        imitate(
+            args.task,
+            args.algo,
+            seed,
+            overrides,
+            args.iterations,
+            args.episodes,
+            args.epochs,
+            args.beta,
+            args.lr,
+            args.batch_size,
+            args.eval_episodes,
+            out,
+            args.name,
+            finetune,
+        )
 
 
 if __name__ == "__main__":

@@ -62,8 +62,17 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
     :return: one cell per (task, N, method, seed), in that order
     :raises ValueError: an unknown task, method or key, or a missing budget (for some N)
     """
-    known = {"n_agents", "methods", "seeds", "half_plane", "transfer_factor", "eval_episodes", "steps", "visual_range",
-             "hyperparams"}
+    known = {
+        "n_agents",
+        "methods",
+        "seeds",
+        "half_plane",
+        "transfer_factor",
+        "eval_episodes",
+        "steps",
+        "visual_range",
+        "hyperparams",
+    }
     defaults = spec.get("defaults", {})
     cells = []
     for task, entry in spec.get("tasks", {}).items():
@@ -86,12 +95,21 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
             steps = budget[n] if isinstance(budget, dict) else budget
             for method in settings["methods"]:
                 for seed in seeds.get(method, seeds.get("other", [])) if isinstance(seeds, dict) else seeds:
-                    cells.append(dict(task=task, method=method, seed=int(seed), steps=int(steps),
-                                      n_agents=int(n), visual_range=float(settings.get("visual_range", 1.0)),
-                                      half_plane=bool(settings.get("half_plane", False)),
-                                      transfer_agents=int(settings.get("transfer_factor", 2)) * int(n),
-                                      eval_episodes=int(settings.get("eval_episodes", 10)), smoke=smoke,
-                                      **({"hyperparams": hyperparams} if hyperparams else {})))
+                    cells.append(
+                        dict(
+                            task=task,
+                            method=method,
+                            seed=int(seed),
+                            steps=int(steps),
+                            n_agents=int(n),
+                            visual_range=float(settings.get("visual_range", 1.0)),
+                            half_plane=bool(settings.get("half_plane", False)),
+                            transfer_agents=int(settings.get("transfer_factor", 2)) * int(n),
+                            eval_episodes=int(settings.get("eval_episodes", 10)),
+                            smoke=smoke,
+                            **({"hyperparams": hyperparams} if hyperparams else {}),
+                        )
+                    )
     return cells
 
 
@@ -110,10 +128,16 @@ def code_version() -> str:
     import subprocess
 
     try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                                check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return commit + ("+dirty" if dirty else "")
@@ -161,8 +185,9 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
                 if "episode" in info:
-                    episodes.append((self.num_timesteps // cell["n_agents"], info["episode"]["r"],
-                                     time.perf_counter() - start))
+                    episodes.append(
+                        (self.num_timesteps // cell["n_agents"], info["episode"]["r"], time.perf_counter() - start)
+                    )
             return True
 
     start = time.perf_counter()
@@ -170,9 +195,14 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
     model.learn(config.n_timesteps, callback=Episodes())
     train_seconds = time.perf_counter() - start
     n_eval = cell["eval_episodes"]
-    result = {**cell, "episodes": episodes, "train_seconds": train_seconds, "code_version": version,
-              "config": config.to_yaml_dict(),
-              "in_dist": evaluate(model, task, config.env_kwargs, episodes=n_eval, seed=10_000 + seed)}
+    result = {
+        **cell,
+        "episodes": episodes,
+        "train_seconds": train_seconds,
+        "code_version": version,
+        "config": config.to_yaml_dict(),
+        "in_dist": evaluate(model, task, config.env_kwargs, episodes=n_eval, seed=10_000 + seed),
+    }
     if cell["half_plane"]:
         mirrored = dict(config.env_kwargs, spawn_angle=math.pi)
         result["mirrored"] = evaluate(model, task, mirrored, episodes=n_eval, seed=20_000 + seed)
@@ -220,8 +250,10 @@ def _finished(cell_dir: Path, cell: dict[str, Any]) -> bool:
 def _store(cell_dir: Path, result: dict[str, Any]) -> None:
     name = cell_name(result)
     _write_atomic(cell_dir / f"{name}.json", result)
-    print(f"done {name}: in-dist return {result['in_dist']['team_return_mean']:.1f} "
-          f"({result['train_seconds']:.0f} s)", flush=True)
+    print(
+        f"done {name}: in-dist return {result['in_dist']['team_return_mean']:.1f} ({result['train_seconds']:.0f} s)",
+        flush=True,
+    )
 
 
 def _run_local(todo: list[dict], cell_dir: Path, workers: int, retries: int, version: str) -> None:
@@ -318,12 +350,23 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float 
     results = [json.loads((out / "cells" / f"{cell_name(c)}.json").read_text()) for c in cells]
     with (out / "learning.csv").open("w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["task", "n_agents", "method", "seed", "env_steps", "team_return", "normalised_score",
-                         "wall_seconds"])
+        writer.writerow(
+            ["task", "n_agents", "method", "seed", "env_steps", "team_return", "normalised_score", "wall_seconds"]
+        )
         for r in results:
             for steps, ret, *seconds in r["episodes"]:
-                writer.writerow([r["task"], r["n_agents"], r["method"], r["seed"], steps, f"{ret:.6g}",
-                                 f"{float(_score(r, ret)):.4f}", f"{seconds[0]:.2f}" if seconds else ""])
+                writer.writerow(
+                    [
+                        r["task"],
+                        r["n_agents"],
+                        r["method"],
+                        r["seed"],
+                        steps,
+                        f"{ret:.6g}",
+                        f"{float(_score(r, ret)):.4f}",
+                        f"{seconds[0]:.2f}" if seconds else "",
+                    ]
+                )
     lines = [f"# Learning benchmark\n\n{settings}\n"]
     for task, n in dict.fromkeys((r["task"], r["n_agents"]) for r in results):
         rows = [r for r in results if (r["task"], r["n_agents"]) == (task, n)]
@@ -332,19 +375,26 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float 
         by_method = {m: [r for r in rows if r["method"] == m] for m in METHODS if any(r["method"] == m for r in rows)}
         with warnings.catch_warnings():  # grid points before a run's first episode are NaN
             warnings.simplefilter("ignore", RuntimeWarning)
-            curves = {m: np.nanmean([_score(r, _curve(r["episodes"], grid)) for r in rs], 0)
-                      for m, rs in by_method.items()}
+            curves = {
+                m: np.nanmean([_score(r, _curve(r["episodes"], grid)) for r in rs], 0) for m, rs in by_method.items()
+            }
             common = min(float(np.nanmax(_kept(c))) for c in curves.values())
         fig, ax = plt.subplots(figsize=(7, 4.5))
         table = []
         for method, rs in by_method.items():
             ax.plot(grid, curves[method], label=method)
-            cols = [method, _mean_std([r["in_dist"]["normalised_score"] for r in rs]),
-                    f"{np.mean([r['in_dist']['team_return_mean'] for r in rs]):.1f}"]
+            cols = [
+                method,
+                _mean_std([r["in_dist"]["normalised_score"] for r in rs]),
+                f"{np.mean([r['in_dist']['team_return_mean'] for r in rs]):.1f}",
+            ]
             for level in (target, common):
                 step = _first_reach(grid, curves[method], level)
-                cols += ["not reached", "-"] if step is None else [
-                    f"{step:,.0f}", f"{np.mean([seconds_at(r, step, horizon) for r in rs]):.0f}"]
+                cols += (
+                    ["not reached", "-"]
+                    if step is None
+                    else [f"{step:,.0f}", f"{np.mean([seconds_at(r, step, horizon) for r in rs]):.0f}"]
+                )
             for key in ("mirrored", "transfer"):
                 cols.append(_mean_std([r[key]["normalised_score"] for r in rs if key in r]))
             cols.append(f"{np.mean([r['train_seconds'] for r in rs]):.0f}")
@@ -358,11 +408,15 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float 
         fig.savefig(out / f"learning_{task}_N{n}.png", dpi=100)
         plt.close(fig)
         seeds = ", ".join(f"{m} {sorted(r['seed'] for r in rs)}" for m, rs in by_method.items())
-        lines.append(f"\n## {task}, N = {n}\n\nSeeds: {seeds}. Scores: deterministic policy after training, mean ± "
-                     f"std over seeds. Steps and seconds: first point from which the seed-mean training curve stays "
-                     f"at or above {target}, or above the best level every method reaches and keeps ({common:.2f}).\n")
-        lines.append(f"| method | final score | final team return | env steps to {target} | seconds to {target} | "
-                     f"env steps to {common:.2f} | seconds to {common:.2f} | mirrored start | transfer | train s |")
+        lines.append(
+            f"\n## {task}, N = {n}\n\nSeeds: {seeds}. Scores: deterministic policy after training, mean ± "
+            f"std over seeds. Steps and seconds: first point from which the seed-mean training curve stays "
+            f"at or above {target}, or above the best level every method reaches and keeps ({common:.2f}).\n"
+        )
+        lines.append(
+            f"| method | final score | final team return | env steps to {target} | seconds to {target} | "
+            f"env steps to {common:.2f} | seconds to {common:.2f} | mirrored start | transfer | train s |"
+        )
         lines.append("|---|---|---|---|---|---|---|---|---|---|")
         lines += ["| " + " | ".join(row) + " |" for row in table]
     text = "\n".join(lines) + "\n"
@@ -379,8 +433,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-agents", type=int, nargs="+", default=[4], help="team sizes (a grid per size)")
     parser.add_argument("--visual-range", type=float, default=1.0)
     parser.add_argument("--half-plane", action="store_true", help="train in one half-plane, test the mirrored one")
-    parser.add_argument("--transfer-factor", type=int, default=2,
-                        help="graph methods are also evaluated at this many times the team size (0: no transfer)")
+    parser.add_argument(
+        "--transfer-factor",
+        type=int,
+        default=2,
+        help="graph methods are also evaluated at this many times the team size (0: no transfer)",
+    )
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--backend", choices=("local", "ray"), default="local")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
@@ -399,24 +457,47 @@ def main(argv: list[str] | None = None) -> None:
         import yaml
 
         cells = grid_cells(yaml.safe_load(Path(args.grid).read_text()), args.smoke)
-        todo = [c for c in cells if not args.report_only and (args.only_tasks is None or c["task"] in args.only_tasks)
-                and (args.only_methods is None or c["method"] in args.only_methods)
-                and (args.only_n_agents is None or c["n_agents"] in args.only_n_agents)]
+        todo = [
+            c
+            for c in cells
+            if not args.report_only
+            and (args.only_tasks is None or c["task"] in args.only_tasks)
+            and (args.only_methods is None or c["method"] in args.only_methods)
+            and (args.only_n_agents is None or c["n_agents"] in args.only_n_agents)
+        ]
         run_grid(todo, out, args.backend, args.workers, args.retries)
         cells = finished_cells(cells, out)  # the report covers every finished cell of the spec
-        settings = (f"The grid of `{args.grid}` (each task's budget and visual range, seeds per method, "
-                    f"half-plane start and mirrored test, transfer to 2 N); the cells finished so far: "
-                    f"{len(cells)}. Command: `{command}`")
+        settings = (
+            f"The grid of `{args.grid}` (each task's budget and visual range, seeds per method, "
+            f"half-plane start and mirrored test, transfer to 2 N); the cells finished so far: "
+            f"{len(cells)}. Command: `{command}`"
+        )
     else:
-        cells = [dict(task=t, method=m, seed=s, steps=args.steps, n_agents=n, visual_range=args.visual_range,
-                      half_plane=args.half_plane, transfer_agents=args.transfer_factor * n,
-                      eval_episodes=args.eval_episodes, smoke=args.smoke)
-                 for t in args.tasks for n in args.n_agents for m in args.methods for s in args.seeds]
+        cells = [
+            dict(
+                task=t,
+                method=m,
+                seed=s,
+                steps=args.steps,
+                n_agents=n,
+                visual_range=args.visual_range,
+                half_plane=args.half_plane,
+                transfer_agents=args.transfer_factor * n,
+                eval_episodes=args.eval_episodes,
+                smoke=args.smoke,
+            )
+            for t in args.tasks
+            for n in args.n_agents
+            for m in args.methods
+            for s in args.seeds
+        ]
         run_grid(cells, out, args.backend, args.workers, args.retries)
-        settings = (f"N = {args.n_agents} agents, visual range {args.visual_range}, budget {args.steps:,} agent-steps "
-                    f"per run, seeds {args.seeds}, "
-                    f"{'half-plane start (angle 0), mirrored test at angle pi' if args.half_plane else 'disc start'}, "
-                    f"transfer to {args.transfer_factor} N. Command: `{command}`")
+        settings = (
+            f"N = {args.n_agents} agents, visual range {args.visual_range}, budget {args.steps:,} agent-steps "
+            f"per run, seeds {args.seeds}, "
+            f"{'half-plane start (angle 0), mirrored test at angle pi' if args.half_plane else 'disc start'}, "
+            f"transfer to {args.transfer_factor} N. Command: `{command}`"
+        )
     print(report(cells, out, settings) if cells else "no finished cell yet")
 
 

@@ -54,12 +54,17 @@ def training_terms(model, tag: str) -> dict:
     log_prob = policy._distribution(mean_actions).log_prob(actions)
     partition = losses["partition_loss"]
     policy_loss = -(advantages * log_prob).mean()
-    grads = {"policy": torch.autograd.grad(policy_loss, params, retain_graph=True, allow_unused=True),
-             "partition": torch.autograd.grad(partition, params, allow_unused=True)}
+    grads = {
+        "policy": torch.autograd.grad(policy_loss, params, retain_graph=True, allow_unused=True),
+        "partition": torch.autograd.grad(partition, params, allow_unused=True),
+    }
 
     def norm(which, module=None):
-        squares = [float((g**2).sum()) for (name, _), g in zip(named, grads[which])
-                   if g is not None and (module is None or name.split(".")[0] == module)]
+        squares = [
+            float((g**2).sum())
+            for (name, _), g in zip(named, grads[which])
+            if g is not None and (module is None or name.split(".")[0] == module)
+        ]
         return math.sqrt(sum(squares))
 
     modules = dict.fromkeys(name.split(".")[0] for name, _ in named)
@@ -73,11 +78,18 @@ def training_terms(model, tag: str) -> dict:
         cut, orth = partition_loss_terms(P, graph.X[:, :, 0], graph.A, graph.mask, network.sigma)
         hard = P.argmax(-1)
         used = [len(torch.unique(h[m])) for h, m in zip(hard, graph.mask)]
-    return {"at": tag, "agent_steps": model.num_timesteps, "partition_loss": float(partition.detach()),
-            "L_cut": float(cut.mean()), "L_orth": float(orth.mean()), "policy_grad_norm": policy_norm,
-            "partition_grad_norm": partition_norm, "grad_norms_per_module": per_module,
-            "assignment_entropy": float(entropy[graph.mask].mean()),
-            "clusters_used": float(np.mean(used))}
+    return {
+        "at": tag,
+        "agent_steps": model.num_timesteps,
+        "partition_loss": float(partition.detach()),
+        "L_cut": float(cut.mean()),
+        "L_orth": float(orth.mean()),
+        "policy_grad_norm": policy_norm,
+        "partition_grad_norm": partition_norm,
+        "grad_norms_per_module": per_module,
+        "assignment_entropy": float(entropy[graph.mask].mean()),
+        "clusters_used": float(np.mean(used)),
+    }
 
 
 def best_partition(model, sigmas: list[float], graphs: int) -> list[dict]:
@@ -99,13 +111,21 @@ def best_partition(model, sigmas: list[float], graphs: int) -> list[dict]:
             X, A, mask = graph.X[b : b + 1, :, 0], graph.A[b : b + 1], graph.mask[b : b + 1]
             n = len(hard)
             P = hard * mask[..., None]
-            losses = partition_loss(P, X.expand(n, -1, -1), A.expand(n, -1, -1), mask.expand(n, -1), sigma, beta,
-                                    "none")
+            losses = partition_loss(
+                P, X.expand(n, -1, -1), A.expand(n, -1, -1), mask.expand(n, -1), sigma, beta, "none"
+            )
             best.append(float(losses.min()))
             flat = torch.full((1, M, K), 1.0 / K) * mask[..., None]
             uniform.append(float(partition_loss(flat, X, A, mask, sigma, beta, "none")))
-        out.append({"sigma": sigma, "graphs": len(best), "nodes": M, "best_hard_partition_loss": float(np.mean(best)),
-                    "uniform_assignment_loss": float(np.mean(uniform))})
+        out.append(
+            {
+                "sigma": sigma,
+                "graphs": len(best),
+                "nodes": M,
+                "best_hard_partition_loss": float(np.mean(best)),
+                "uniform_assignment_loss": float(np.mean(uniform)),
+            }
+        )
     return out
 
 

@@ -22,8 +22,9 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: dict, name: str, out: Path,
-          episodes: int):
+def probe(
+    task: str, algo: str, seed: int, steps: int, every: int, overrides: dict, name: str, out: Path, episodes: int
+):
     """Train one variant for ``steps`` agent-steps, appending an evaluation row to ``out`` every
     ``every`` agent-steps and at the end; returns the trained model."""
     import torch
@@ -42,10 +43,18 @@ def probe(task: str, algo: str, seed: int, steps: int, every: int, overrides: di
         began = time.perf_counter()
         seconds = began - clock["start"] - clock["evaluating"]  # evaluation time is not training time
         summary = evaluate(model, task, config.env_kwargs, episodes=episodes, seed=50_000 + 100 * seed)
-        row = {"name": name, "task": task, "algo": algo, "seed": seed, "agent_steps": model.num_timesteps,
-               "train_seconds": round(seconds, 1), "final": model.num_timesteps >= steps, "overrides": overrides,
-               "log_std": round(model.policy.log_std.mean().item(), 3),
-               **{k: v for k, v in summary.items() if isinstance(v, (int, float))}}
+        row = {
+            "name": name,
+            "task": task,
+            "algo": algo,
+            "seed": seed,
+            "agent_steps": model.num_timesteps,
+            "train_seconds": round(seconds, 1),
+            "final": model.num_timesteps >= steps,
+            "overrides": overrides,
+            "log_std": round(model.policy.log_std.mean().item(), 3),
+            **{k: v for k, v in summary.items() if isinstance(v, (int, float))},
+        }
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
         print(json.dumps(row), flush=True)

@@ -19,26 +19,34 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the scripted policies shown per task (names in :data:`envs.scripted.SCRIPTED`), the reference
 #: first, each with the env arguments it is played at (the decentralised ones depend on the visual
 #: range: they are shown at 1.0 and 2.0)
-POLICIES = {"rendezvous": {
-                "centroid (reference)": ("centroid", {}),
-                "local centroid (decentralised)": ("local_centroid", {}),
-                "local centroid (decentralised), visual range 2.0": ("local_centroid", {"visual_range": 2.0})},
-            "pursuit": {"chase (reference)": ("chase", {})},
-            "resource_collection": {
-                "assign and go (reference)": ("assign_and_go", {}),
-                "nearest pool (no agreement)": ("nearest_pool", {}),
-                "local assign and go (decentralised)": ("local_assign_and_go", {}),
-                "local assign and go (decentralised), visual range 2.0": ("local_assign_and_go", {"visual_range": 2.0}),
-                "reactive assign and go (decentralised, replanned every step)": ("reactive_assign_and_go", {})}}
+POLICIES = {
+    "rendezvous": {
+        "centroid (reference)": ("centroid", {}),
+        "local centroid (decentralised)": ("local_centroid", {}),
+        "local centroid (decentralised), visual range 2.0": ("local_centroid", {"visual_range": 2.0}),
+    },
+    "pursuit": {"chase (reference)": ("chase", {})},
+    "resource_collection": {
+        "assign and go (reference)": ("assign_and_go", {}),
+        "nearest pool (no agreement)": ("nearest_pool", {}),
+        "local assign and go (decentralised)": ("local_assign_and_go", {}),
+        "local assign and go (decentralised), visual range 2.0": ("local_assign_and_go", {"visual_range": 2.0}),
+        "reactive assign and go (decentralised, replanned every step)": ("reactive_assign_and_go", {}),
+    },
+}
 
 
 def table(agents: list[int], episodes: int) -> str:
-    lines = ["# Scripted references", "",
-             f"Team return per episode, mean ± std over {episodes} episodes (seeds 10000 + k), each task at its "
-             f"default settings (visual range 1.0, 200 steps) unless the row says otherwise. Command: "
-             f"`python -m benchmarks.references --episodes {episodes}`.", "",
-             "| task | policy | " + " | ".join(f"N = {n}" for n in agents) + " |",
-             "|---|---|" + "---|" * len(agents)]
+    lines = [
+        "# Scripted references",
+        "",
+        f"Team return per episode, mean ± std over {episodes} episodes (seeds 10000 + k), each task at its "
+        f"default settings (visual range 1.0, 200 steps) unless the row says otherwise. Command: "
+        f"`python -m benchmarks.references --episodes {episodes}`.",
+        "",
+        "| task | policy | " + " | ".join(f"N = {n}" for n in agents) + " |",
+        "|---|---|" + "---|" * len(agents),
+    ]
     for task in TASKS:
         rows = {**POLICIES[task], "uniformly random": (None, {})}
         for label, (name, env_kwargs) in rows.items():

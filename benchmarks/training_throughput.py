@@ -33,14 +33,18 @@ class Variant(NamedTuple):
 METHODS: dict[str, Variant] = {
     "sb3-mlp": Variant(None, {}, "SB3 PPO MlpPolicy (reference)"),
     **{name: Variant(spec.policy, {}, spec.description) for name, spec in ALGOS.items() if not spec.fixed},
-    "hepn-wide": Variant("HEPNPolicy", dict(hidden_dim=128, message_dim=128, n_layers=2),
-                         "HEPN at Table 1's width: hidden 128, messages 128, 2+1 EGN layers"),
+    "hepn-wide": Variant(
+        "HEPNPolicy",
+        dict(hidden_dim=128, message_dim=128, n_layers=2),
+        "HEPN at Table 1's width: hidden 128, messages 128, 2+1 EGN layers",
+    ),
     "egnn-2": Variant("EGNNPolicy", dict(n_layers=2), "flat EGNN with 2 EGN layers"),
 }
 
 
-def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int | None,
-             neighbours: int | None = None) -> dict:
+def run_cell(
+    method: str, n_agents: int, copies: int, updates: int, chunk: int | None, neighbours: int | None = None
+) -> dict:
     import torch
     from stable_baselines3 import PPO
 
@@ -53,8 +57,14 @@ def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int |
     if variant.policy is None:
         model = PPO("MlpPolicy", venv, n_steps=200, batch_size=rows, n_epochs=5, seed=0)
     else:
-        model = HEPNPPO(variant.policy, venv, n_steps=200, gradient_chunk_size=chunk, seed=0,
-                        policy_kwargs=dict(layout=venv.layout, **variant.policy_kwargs))
+        model = HEPNPPO(
+            variant.policy,
+            venv,
+            n_steps=200,
+            gradient_chunk_size=chunk,
+            seed=0,
+            policy_kwargs=dict(layout=venv.layout, **variant.policy_kwargs),
+        )
     start = time.perf_counter()
     model.learn(rows)  # warm-up: allocations, numba, first update
     if updates > 0:
@@ -63,13 +73,28 @@ def run_cell(method: str, n_agents: int, copies: int, updates: int, chunk: int |
     seconds = time.perf_counter() - start
     updates = max(updates, 1)
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    return {"method": method, "N": n_agents, "neighbours": neighbours, "agent_steps_per_s": updates * rows / seconds,
-            "peak_gb": peak_gb}
+    return {
+        "method": method,
+        "N": n_agents,
+        "neighbours": neighbours,
+        "agent_steps_per_s": updates * rows / seconds,
+        "peak_gb": peak_gb,
+    }
 
 
 def _subprocess_cell(method: str, n_agents: int, args) -> dict:
-    cmd = [sys.executable, "-m", "benchmarks.training_throughput", "--cell", method, str(n_agents),
-           "--copies", str(args.copies), "--updates", str(args.updates)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "benchmarks.training_throughput",
+        "--cell",
+        method,
+        str(n_agents),
+        "--copies",
+        str(args.copies),
+        "--updates",
+        str(args.updates),
+    ]
     if args.chunk:
         cmd += ["--chunk", str(args.chunk)]
     if getattr(args, "neighbours", None):
@@ -90,12 +115,17 @@ def main() -> None:
     parser.add_argument("--cell", nargs=2, metavar=("METHOD", "N"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.cell:
-        print(json.dumps(run_cell(args.cell[0], int(args.cell[1]), args.copies, args.updates, args.chunk,
-                                  args.neighbours)))
+        print(
+            json.dumps(
+                run_cell(args.cell[0], int(args.cell[1]), args.copies, args.updates, args.chunk, args.neighbours)
+            )
+        )
         return
 
-    print(f"Rendezvous, {args.copies} copies, n_steps 200, 1 minibatch, 5 epochs; "
-          f"HEPN gradient chunks of {args.chunk} rows")
+    print(
+        f"Rendezvous, {args.copies} copies, n_steps 200, 1 minibatch, 5 epochs; "
+        f"HEPN gradient chunks of {args.chunk} rows"
+    )
     print(f"{'method':<10} {'N':>3} {'agent-steps/s':>14} {'x MLP':>7} {'peak GB':>8}")
     from benchmarks.env_throughput import _rate, vecenv_step
 

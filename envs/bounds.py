@@ -51,9 +51,12 @@ class BoundedSpaces:
 
     def _check_limits(self) -> None:
         """Check the bounds derived from several arguments (tasks add theirs, e.g. the reward's)."""
-        check_limit("spawn_radius, max_cycles, dt, v_max",
-                    "the agents' position bound spawn_radius + 2 * max_cycles * dt * |v_max|",
-                    self.position_bound("agent"), MAGNITUDE_LIMIT)
+        check_limit(
+            "spawn_radius, max_cycles, dt, v_max",
+            "the agents' position bound spawn_radius + 2 * max_cycles * dt * |v_max|",
+            self.position_bound("agent"),
+            MAGNITUDE_LIMIT,
+        )
 
     def _velocity_bound(self, node_type: str) -> tuple[np.ndarray, float]:
         """Bounds on a node type's velocity: ``((2,) per axis, speed)``; agents ``v_max``, entities static."""

@@ -44,15 +44,13 @@ class SlotView(NamedTuple):
     """The slot tables of one view (the local observation or the global state's rows)."""
 
     layout: GraphLayout
-    nodes: np.ndarray       #: (N, S) node of each slot; with ``nearest``, the entity slots only
-    nearest: int | None     #: the agent slots hold the nearest this many agents, chosen each step
-    template: np.ndarray    #: (N, S, 1 + T) the constant leading fields: present = 1, type one-hot
-    ranges: np.ndarray      #: (S,) the observation range of each slot
+    nodes: np.ndarray  #: (N, S) node of each slot; with ``nearest``, the entity slots only
+    nearest: int | None  #: the agent slots hold the nearest this many agents, chosen each step
+    template: np.ndarray  #: (N, S, 1 + T) the constant leading fields: present = 1, type one-hot
+    ranges: np.ndarray  #: (S,) the observation range of each slot
 
 
-def sample_spawn(
-    rng: np.random.Generator, n: int, radius: float, spawn: str, spawn_angle: float
-) -> np.ndarray:
+def sample_spawn(rng: np.random.Generator, n: int, radius: float, spawn: str, spawn_angle: float) -> np.ndarray:
     """``n`` points uniform in the disc of ``radius``, or in its half ``<x, u(angle)> >= 0``."""
     r = radius * np.sqrt(rng.random(n))
     if spawn == "disc":
@@ -133,13 +131,15 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         self.dt = check_real("dt", dt)
         self.v_max = check_speed_box("v_max", v_max)
         self.visual_range = check_real("visual_range", visual_range, allow_inf=True)
-        self.max_neighbours = None if max_neighbours is None else check_int("max_neighbours", max_neighbours, 1,
-                                                                            MAX_AGENTS)
+        self.max_neighbours = (
+            None if max_neighbours is None else check_int("max_neighbours", max_neighbours, 1, MAX_AGENTS)
+        )
         self.spawn = check_choice("spawn", spawn, SPAWNS)
         self.spawn_radius = check_real("spawn_radius", spawn_radius)
         self.spawn_angle = check_real("spawn_angle", spawn_angle, SIGNED)
-        self.render_mode = check_choice("render_mode", render_mode, tuple(self.metadata["render_modes"]),
-                                        allow_none=True)
+        self.render_mode = check_choice(
+            "render_mode", render_mode, tuple(self.metadata["render_modes"]), allow_none=True
+        )
         self._resolve_task_defaults()
         self._check_limits()
 
@@ -197,9 +197,11 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
             nodes=np.ascontiguousarray(np.concatenate([others, entities], axis=1) if nearest is None else entities),
             nearest=nearest,
             # the constant leading fields of every slot: present = 1 and the type one-hot
-            template=np.ascontiguousarray(np.broadcast_to(np.c_[np.ones(len(types)), onehot], (n, len(types),
-                                                                                                1 + len(NODE_TYPES)))),
-            ranges=np.array([self._range_of(t) for t in types]))
+            template=np.ascontiguousarray(
+                np.broadcast_to(np.c_[np.ones(len(types)), onehot], (n, len(types), 1 + len(NODE_TYPES)))
+            ),
+            ranges=np.array([self._range_of(t) for t in types]),
+        )
 
     def _range_of(self, node_type: str) -> float:
         """Observation range of a node type; agents and obstacles use ``visual_range``."""
@@ -285,8 +287,11 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         unknown = [key for key in options if key not in accepted]
         if unknown and not self._warned_options:
             self._warned_options = True
-            warnings.warn(f"options: ignoring unknown keys {unknown}; accepted: {list(accepted)} "
-                          "(warned once per env)", UserWarning, stacklevel=3)
+            warnings.warn(
+                f"options: ignoring unknown keys {unknown}; accepted: {list(accepted)} (warned once per env)",
+                UserWarning,
+                stacklevel=3,
+            )
         return {key: value for key, value in options.items() if key in accepted}
 
     def step(self, actions: dict[str, np.ndarray]):
@@ -347,9 +352,18 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
             near = kernels.nearest_agents(self.agent_positions, view.nearest, self.visual_range)
             nodes = np.ascontiguousarray(np.concatenate([near, view.nodes], axis=1))
         out = np.empty((n, view.layout.size), dtype=np.float32)
-        dist = kernels.observe(self.agent_positions, self.agent_velocities, self.entity_positions,
-                               self.entity_velocities, self.agent_headings, nodes, view.template, view.ranges,
-                               global_view, out)
+        dist = kernels.observe(
+            self.agent_positions,
+            self.agent_velocities,
+            self.entity_positions,
+            self.entity_velocities,
+            self.agent_headings,
+            nodes,
+            view.template,
+            view.ranges,
+            global_view,
+            out,
+        )
         if self.extra_names:
             slots = out[:, EGO_DIM:].reshape(n, view.layout.n_slots, -1)
             visible = np.ones_like(dist) if global_view else (dist <= view.ranges)
@@ -385,20 +399,26 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         return action
 
     @staticmethod
-    def _option_array(options: dict, key: str, shape: tuple[int, ...],
-                      default: np.ndarray | None = None) -> np.ndarray | None:
+    def _option_array(
+        options: dict, key: str, shape: tuple[int, ...], default: np.ndarray | None = None
+    ) -> np.ndarray | None:
         """A reset option as a finite real float64 array of ``shape`` (``default`` if absent)."""
         return real_array(f"options[{key!r}]", options[key], shape) if key in options else default
 
-    def _option_positions(self, options: dict, key: str, shape: tuple[int, ...],
-                          default: np.ndarray | None = None) -> np.ndarray | None:
+    def _option_positions(
+        self, options: dict, key: str, shape: tuple[int, ...], default: np.ndarray | None = None
+    ) -> np.ndarray | None:
         """Start positions from the reset options, each of norm at most :attr:`start_bound`."""
         value = self._option_array(options, key, shape)
         if value is None:
             return default
-        return check_norms(f"options[{key!r}]", value, self.start_bound,
-                           "the start bound R = spawn_radius + max_cycles * dt * |v_max|",
-                           "a larger spawn_radius or max_cycles widens it")
+        return check_norms(
+            f"options[{key!r}]",
+            value,
+            self.start_bound,
+            "the start bound R = spawn_radius + max_cycles * dt * |v_max|",
+            "a larger spawn_radius or max_cycles widens it",
+        )
 
     def _option_velocities(self, options: dict, key: str, shape: tuple[int, ...], node_type: str) -> np.ndarray:
         """Start velocities from the reset options (zero if absent), clipped per axis to the node

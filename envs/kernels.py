@@ -34,8 +34,9 @@ def integrate(positions, headings, action, v_max, dt):
 
 
 @numba.njit(cache=True)
-def observe(agent_pos, agent_vel, entity_pos, entity_vel, headings, slot_nodes, slot_head, slot_range,
-            global_view, out):
+def observe(
+    agent_pos, agent_vel, entity_pos, entity_vel, headings, slot_nodes, slot_head, slot_range, global_view, out
+):
     """Fill ``out`` (N, 4 + S * D) with every agent's observation row (see envs.layout).
 
     Node ``j`` of ``slot_nodes`` is agent ``j`` for ``j < N`` and entity ``j - N`` after; ``-1``

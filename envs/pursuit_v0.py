@@ -77,9 +77,12 @@ class PursuitEnv(SwarmEnv):
 
     def _check_limits(self) -> None:
         super()._check_limits()
-        check_limit("prey_speed, spawn_radius, max_cycles, dt, v_max",
-                    "the prey's position bound R + max_cycles * dt * prey_speed", self.position_bound("prey"),
-                    MAGNITUDE_LIMIT)
+        check_limit(
+            "prey_speed, spawn_radius, max_cycles, dt, v_max",
+            "the prey's position bound R + max_cycles * dt * prey_speed",
+            self.position_bound("prey"),
+            MAGNITUDE_LIMIT,
+        )
 
     def _velocity_bound(self, node_type: str) -> tuple[np.ndarray, float]:
         if node_type == "prey":
@@ -120,8 +123,9 @@ class PursuitEnv(SwarmEnv):
 
     def _move_entities(self) -> None:
         if self.prey_policy == "flee":
-            velocity = flee_velocity(self.entity_positions[0], self.agent_positions, self.prey_sense_range,
-                                     self.prey_speed)
+            velocity = flee_velocity(
+                self.entity_positions[0], self.agent_positions, self.prey_sense_range, self.prey_speed
+            )
         elif self.prey_policy == "random":
             phi = self._rng.uniform(-np.pi, np.pi)
             velocity = self.prey_speed * np.array([np.cos(phi), np.sin(phi)])
@@ -152,8 +156,11 @@ class PursuitEnv(SwarmEnv):
         :return: the three metrics
         """
         distances = trace["prey_distance"]
-        return {"final_prey_distance": float(distances[-1]), "min_prey_distance": float(distances.min()),
-                "captured": float(distances.min() < self.capture_radius)}
+        return {
+            "final_prey_distance": float(distances[-1]),
+            "min_prey_distance": float(distances.min()),
+            "captured": float(distances.min() < self.capture_radius),
+        }
 
 
 def parallel_env(**kwargs) -> PursuitEnv:

@@ -7,8 +7,20 @@ from envs import assignment, scoring, scripted
 OLD_NAMES = {
     assignment: ("_choices", "balanced_assignment", "hungarian"),
     scoring: ("normalised_score", "run_episode", "yardstick"),
-    scripted: ("REFERENCES", "AssignAndGo", "Centroid", "Chase", "LocalAssignAndGo", "LocalCentroid", "NearestPool",
-               "ReactiveAssignAndGo", "Reference", "UniformRandom", "_into_box", "_towards"),
+    scripted: (
+        "REFERENCES",
+        "AssignAndGo",
+        "Centroid",
+        "Chase",
+        "LocalAssignAndGo",
+        "LocalCentroid",
+        "NearestPool",
+        "ReactiveAssignAndGo",
+        "Reference",
+        "UniformRandom",
+        "_into_box",
+        "_towards",
+    ),
 }
 globals().update({name: getattr(home, name) for home, names in OLD_NAMES.items() for name in names})
 __all__ = [name for names in OLD_NAMES.values() for name in names]

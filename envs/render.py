@@ -40,8 +40,10 @@ class Renderer:
         scale = self.size / (2 * extent)
 
         def to_px(p: np.ndarray) -> np.ndarray:
-            return np.stack([(p[..., 0] - centre[0]) * scale + self.size / 2,
-                             self.size / 2 - (p[..., 1] - centre[1]) * scale], axis=-1)
+            return np.stack(
+                [(p[..., 0] - centre[0]) * scale + self.size / 2, self.size / 2 - (p[..., 1] - centre[1]) * scale],
+                axis=-1,
+            )
 
         if np.isfinite(env.visual_range):
             for p in to_px(env.agent_positions):

@@ -40,8 +40,12 @@ class RendezvousEnv(SwarmEnv):
 
     def _check_limits(self) -> None:
         super()._check_limits()
-        check_limit("n_agents, action_penalty, spawn_radius, max_cycles, dt, v_max",
-                    "the reward bound N (N - 1) P + action_penalty N |v_max|", self.reward_bound(), REWARD_LIMIT)
+        check_limit(
+            "n_agents, action_penalty, spawn_radius, max_cycles, dt, v_max",
+            "the reward bound N (N - 1) P + action_penalty N |v_max|",
+            self.reward_bound(),
+            REWARD_LIMIT,
+        )
 
     def _reward(self, action: np.ndarray) -> float:
         pair_sum = sum_pairwise_distances(self.agent_positions)

@@ -74,14 +74,20 @@ class ResourceCollectionEnv(SwarmEnv):
         at most ``C_max = N (N - 1) / 2 + N n_obstacles`` collisions, each ``|n_r - n_bar| <= N``."""
         n = self.n_agents
         collisions = n * (n - 1) / 2 + n * self.n_obstacles
-        return (n * (self.position_bound("agent") + self.start_bound) + self.collision_penalty * collisions
-                + self.balance_penalty * self.n_pools * n)
+        return (
+            n * (self.position_bound("agent") + self.start_bound)
+            + self.collision_penalty * collisions
+            + self.balance_penalty * self.n_pools * n
+        )
 
     def _check_limits(self) -> None:
         super()._check_limits()
-        check_limit("n_agents, n_pools, n_obstacles, collision_penalty, balance_penalty, spawn_radius, max_cycles, "
-                    "dt, v_max", "the reward bound N (P + R) + alpha C_max + beta n_pools N", self.reward_bound(),
-                    REWARD_LIMIT)
+        check_limit(
+            "n_agents, n_pools, n_obstacles, collision_penalty, balance_penalty, spawn_radius, max_cycles, dt, v_max",
+            "the reward bound N (P + R) + alpha C_max + beta n_pools N",
+            self.reward_bound(),
+            REWARD_LIMIT,
+        )
 
     @property
     def pool_positions(self) -> np.ndarray:
@@ -106,14 +112,16 @@ class ResourceCollectionEnv(SwarmEnv):
             default = sample_spawn(self._rng, count, self.spawn_radius, "disc", 0.0)
             return self._option_positions(options, key, (count, 2), default)
 
-        positions = np.concatenate([place("pool_positions", self.n_pools),
-                                    place("obstacle_positions", self.n_obstacles)])
+        positions = np.concatenate(
+            [place("pool_positions", self.n_pools), place("obstacle_positions", self.n_obstacles)]
+        )
         return positions, np.zeros_like(positions)
 
     def reward_terms(self) -> tuple[float, int, np.ndarray]:
         """``(sum_i min_r d_ir, C, n_r)`` at the current state."""
-        return resource_terms(self.agent_positions, self.pool_positions, self.obstacle_positions,
-                              self.pool_radius, self.collision_radius)
+        return resource_terms(
+            self.agent_positions, self.pool_positions, self.obstacle_positions, self.pool_radius, self.collision_radius
+        )
 
     @staticmethod
     def _imbalance(counts: np.ndarray) -> float:
@@ -131,8 +139,11 @@ class ResourceCollectionEnv(SwarmEnv):
         :return: the per-step values
         """
         nearest, collisions, counts = self.reward_terms()
-        return {"balance": self._imbalance(counts), "collisions": float(collisions),
-                "pool_distance": nearest / self.n_agents}
+        return {
+            "balance": self._imbalance(counts),
+            "collisions": float(collisions),
+            "pool_distance": nearest / self.n_agents,
+        }
 
     def episode_metrics(self, trace: dict[str, np.ndarray]) -> dict[str, float]:
         """``final_balance``, ``collisions`` summed over the steps and ``final_mean_pool_distance``.
@@ -140,8 +151,11 @@ class ResourceCollectionEnv(SwarmEnv):
         :param trace: the episode's ``balance``, ``collisions`` and ``pool_distance`` values
         :return: the three metrics
         """
-        return {"final_balance": float(trace["balance"][-1]), "collisions": float(trace["collisions"].sum()),
-                "final_mean_pool_distance": float(trace["pool_distance"][-1])}
+        return {
+            "final_balance": float(trace["balance"][-1]),
+            "collisions": float(trace["collisions"].sum()),
+            "final_mean_pool_distance": float(trace["pool_distance"][-1]),
+        }
 
     def _slot_extras(self, dist: np.ndarray) -> np.ndarray:
         extras = np.zeros((*dist.shape, 1))

@@ -115,8 +115,9 @@ class AssignAndGo:
 
     gain: float | None = None  # the class default, for instances pickled before it existed
 
-    def __init__(self, spacing: float = 1.45, margin: float = 1.25, push: float = 1.0,
-                 gain: float | None = None) -> None:
+    def __init__(
+        self, spacing: float = 1.45, margin: float = 1.25, push: float = 1.0, gain: float | None = None
+    ) -> None:
         self.spacing, self.margin, self.push, self.gain = spacing, margin, push, gain
         self.spots: np.ndarray | None = None
 
@@ -154,8 +155,11 @@ class AssignAndGo:
         angles = turns[:, None] + 2 * np.pi * np.arange(k) / k  # (T, k)
         offsets = radii[:, None, None, None] * np.stack([np.cos(angles), np.sin(angles)], -1)  # (R, T, k, 2)
         rings = centres[:, None, None] + offsets.reshape(1, -1, k, 2)  # (P, R * T, k, 2)
-        clearance = np.full(rings.shape[:2], np.inf) if len(obstacles) == 0 else np.linalg.norm(
-            rings[:, :, :, None] - obstacles[None, None, None], axis=-1).min(axis=(2, 3))  # (P, R * T)
+        clearance = (
+            np.full(rings.shape[:2], np.inf)
+            if len(obstacles) == 0
+            else np.linalg.norm(rings[:, :, :, None] - obstacles[None, None, None], axis=-1).min(axis=(2, 3))
+        )  # (P, R * T)
         safe = np.minimum(clearance, self.margin * cr)  # beyond the margin, more clearance does not matter
         radius = np.repeat(radii, len(turns))
         best = [np.lexsort((radius, -safe[p]))[0] for p in range(len(centres))]
@@ -197,8 +201,9 @@ class LocalAssignAndGo(AssignAndGo):
     def reset(self, env: Any) -> None:
         positions = env.agent_positions
         seen = np.linalg.norm(positions[:, None] - positions[None], axis=-1) <= env.visual_range  # (N, N)
-        self.spots = np.stack([self._plan(env, positions[seen[i]])[np.flatnonzero(seen[i]) == i][0]
-                               for i in range(len(positions))])
+        self.spots = np.stack(
+            [self._plan(env, positions[seen[i]])[np.flatnonzero(seen[i]) == i][0] for i in range(len(positions))]
+        )
 
 
 class ReactiveAssignAndGo(AssignAndGo):
@@ -227,8 +232,12 @@ class ReactiveAssignAndGo(AssignAndGo):
         sees = np.linalg.norm(positions[:, None] - positions[None], axis=-1) <= env.visual_range  # (N, N)
         np.fill_diagonal(sees, False)
         sees_obstacle = np.linalg.norm(positions[:, None] - obstacles[None], axis=-1) <= env.visual_range  # (N, O)
-        return np.stack([self.command(env, positions[i], positions[sees[i]], pools, obstacles[sees_obstacle[i]],
-                                      len(positions)) for i in range(len(positions))])  # a scripted reference
+        return np.stack(
+            [
+                self.command(env, positions[i], positions[sees[i]], pools, obstacles[sees_obstacle[i]], len(positions))
+                for i in range(len(positions))
+            ]
+        )  # a scripted reference
 
     def act_on_observations(self, env: Any, rows: np.ndarray, layout: Any, n_agents: int) -> np.ndarray:
         """The commands of the agents whose local observations are ``rows``.
@@ -246,20 +255,32 @@ class ReactiveAssignAndGo(AssignAndGo):
         pool_slots = types == "pool"
         if not present[:, pool_slots].all():
             raise ValueError("every pool must be observed (pool_visual_range=inf) to plan from observations")
-        return np.stack([self.command(env, ego[b, :2], bodies[b, present[b] & (types == "agent")],
-                                      bodies[b, pool_slots], bodies[b, present[b] & (types == "obstacle")], n_agents)
-                         for b in range(len(rows))]).reshape(len(rows), 2)
+        return np.stack(
+            [
+                self.command(
+                    env,
+                    ego[b, :2],
+                    bodies[b, present[b] & (types == "agent")],
+                    bodies[b, pool_slots],
+                    bodies[b, present[b] & (types == "obstacle")],
+                    n_agents,
+                )
+                for b in range(len(rows))
+            ]
+        ).reshape(len(rows), 2)
 
-    def command(self, env: Any, own: np.ndarray, others: np.ndarray, pools: np.ndarray, obstacles: np.ndarray,
-                n_agents: int) -> np.ndarray:
+    def command(
+        self, env: Any, own: np.ndarray, others: np.ndarray, pools: np.ndarray, obstacles: np.ndarray, n_agents: int
+    ) -> np.ndarray:
         """One agent's ``(2,)`` command from its view: its position, the agents and obstacles it
         sees, every pool, and the team size."""
         velocity = _towards(own, self.place(env, own, others, pools, obstacles, n_agents), env, self.gain)
         away = own - np.concatenate([others, obstacles]).reshape(-1, 2)  # (seen bodies, 2)
         return _into_box(velocity + self._repulsion(env, away), env.v_max)
 
-    def place(self, env: Any, own: np.ndarray, others: np.ndarray, pools: np.ndarray, obstacles: np.ndarray,
-              n_agents: int) -> np.ndarray:
+    def place(
+        self, env: Any, own: np.ndarray, others: np.ndarray, pools: np.ndarray, obstacles: np.ndarray, n_agents: int
+    ) -> np.ndarray:
         """The ``(2,)`` place the agent at ``own`` takes in the plan of what it sees."""
         places_per_pool = -(-n_agents // len(pools))
         places = self._rings(env, pools, places_per_pool, obstacles).reshape(-1, 2)  # pool by pool
@@ -311,15 +332,21 @@ SCRIPTED: dict[str, Scripted] = {
     "smooth_assign_and_go": Scripted("resource_collection", ReactiveAssignAndGo, {"gain": 3.0}),
 }
 #: the reference of each task (the normalised score's 1.0)
-REFERENCES: dict[str, Scripted] = {"rendezvous": SCRIPTED["centroid"], "pursuit": SCRIPTED["chase"],
-                                   "resource_collection": SCRIPTED["assign_and_go"]}
+REFERENCES: dict[str, Scripted] = {
+    "rendezvous": SCRIPTED["centroid"],
+    "pursuit": SCRIPTED["chase"],
+    "resource_collection": SCRIPTED["assign_and_go"],
+}
 #: the decentralised scripted policy of each task, from what each agent sees (``benchmarks.imitation``
 #: imitates it; Pursuit has none: its chase reads the prey's true position)
-TEACHERS: dict[str, Scripted] = {"rendezvous": SCRIPTED["local_centroid"],
-                                 "resource_collection": SCRIPTED["reactive_assign_and_go"]}
+TEACHERS: dict[str, Scripted] = {
+    "rendezvous": SCRIPTED["local_centroid"],
+    "resource_collection": SCRIPTED["reactive_assign_and_go"],
+}
 #: the experts of the imitation term, by name: the scripted policies that plan from observation rows
-EXPERTS: dict[str, Scripted] = {name: entry for name, entry in SCRIPTED.items()
-                                if hasattr(entry.policy, "act_on_observations")}
+EXPERTS: dict[str, Scripted] = {
+    name: entry for name, entry in SCRIPTED.items() if hasattr(entry.policy, "act_on_observations")
+}
 
 
 @dataclass(frozen=True)
@@ -349,8 +376,12 @@ class ObservationExpert:
         if not np.isinf(getattr(env, "pool_visual_range", np.inf)):
             raise ValueError(f"expert {name!r} plans from every pool: it needs pool_visual_range=inf")
         self.name, self.policy, self.n_agents = name, EXPERTS[name](), int(env.n_agents)
-        self.constants = TaskConstants(float(env.collision_radius), float(env.pool_radius), float(env.dt),
-                                       np.asarray(env.v_max, dtype=np.float64).copy())
+        self.constants = TaskConstants(
+            float(env.collision_radius),
+            float(env.pool_radius),
+            float(env.dt),
+            np.asarray(env.v_max, dtype=np.float64).copy(),
+        )
         self.actor_layout: GraphLayout = layout.actor
         self.actor_slice = layout.actor_slice
 
@@ -359,16 +390,18 @@ class ObservationExpert:
 
         :param rows: observation rows of the VecEnv (actor part first, as ``layout`` lays them out)
         """
-        commands = self.policy.act_on_observations(self.constants, rows[:, self.actor_slice], self.actor_layout,
-                                                   self.n_agents)
+        commands = self.policy.act_on_observations(
+            self.constants, rows[:, self.actor_slice], self.actor_layout, self.n_agents
+        )
         return commands.astype(np.float32)
 
     def __repr__(self) -> str:
         return f"ObservationExpert({self.name!r}, n_agents={self.n_agents})"
 
 
-def make_expert(name: str | None, task: str, env_kwargs: dict[str, Any], layout: ObservationLayout
-                ) -> ObservationExpert | None:
+def make_expert(
+    name: str | None, task: str, env_kwargs: dict[str, Any], layout: ObservationLayout
+) -> ObservationExpert | None:
     """The expert ``name`` for ``task`` with ``env_kwargs``.
 
     :param name: a key of :data:`EXPERTS`; ``None``: no expert

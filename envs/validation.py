@@ -118,8 +118,9 @@ def check_speed_box(name: str, value: Any) -> np.ndarray:
             return np.array([check_real(name, v) for v in items])
         except ValueError:
             pass
-    raise ValueError(f"{name} must be a real number in [{POSITIVE[0]:g}, {POSITIVE[1]:g}] or a pair of them, "
-                     f"got {describe(value)}")
+    raise ValueError(
+        f"{name} must be a real number in [{POSITIVE[0]:g}, {POSITIVE[1]:g}] or a pair of them, got {describe(value)}"
+    )
 
 
 def real_array(name: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
@@ -156,8 +157,9 @@ def check_norms(name: str, vectors: np.ndarray, limit: float, what: str, hint: s
     """
     norms = np.linalg.norm(vectors, axis=-1)
     if not (norms <= limit).all():
-        raise ValueError(f"{name}: a vector of norm {norms.max():.6g} exceeds {what} = {limit:.6g}"
-                         + (f"; {hint}" if hint else ""))
+        raise ValueError(
+            f"{name}: a vector of norm {norms.max():.6g} exceeds {what} = {limit:.6g}" + (f"; {hint}" if hint else "")
+        )
     return vectors
 
 
@@ -174,7 +176,23 @@ def check_limit(names: str, what: str, value: float, limit: float) -> None:
 
 
 __all__ = [
-    "MAGNITUDE_LIMIT", "POSITIVE_MIN", "REWARD_LIMIT", "MAX_AGENTS", "MAX_ENTITIES", "MAX_CYCLES",
-    "POSITIVE", "NON_NEGATIVE", "SIGNED", "describe", "is_real", "check_int", "check_real", "check_bool",
-    "check_choice", "check_speed_box", "real_array", "check_norms", "check_limit",
+    "MAGNITUDE_LIMIT",
+    "POSITIVE_MIN",
+    "REWARD_LIMIT",
+    "MAX_AGENTS",
+    "MAX_ENTITIES",
+    "MAX_CYCLES",
+    "POSITIVE",
+    "NON_NEGATIVE",
+    "SIGNED",
+    "describe",
+    "is_real",
+    "check_int",
+    "check_real",
+    "check_bool",
+    "check_choice",
+    "check_speed_box",
+    "real_array",
+    "check_norms",
+    "check_limit",
 ]

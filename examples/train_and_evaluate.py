@@ -1,7 +1,7 @@
 """Train HEPN on Rendezvous from Python, with team-aware evaluation during training, then reload it.
 
-    python examples/train_and_evaluate.py                 # about two minutes on 2 CPU cores
-    python examples/train_and_evaluate.py --steps 3200 --eval-every 1    # a quick smoke run
+python examples/train_and_evaluate.py                 # about two minutes on 2 CPU cores
+python examples/train_and_evaluate.py --steps 3200 --eval-every 1    # a quick smoke run
 """
 
 from __future__ import annotations
@@ -28,8 +28,13 @@ def main(argv: list[str] | None = None) -> None:
     eval_env = make_vec_env("rendezvous", n_envs=2, env_kwargs=env_kwargs, seed=100)
     model = HEPNPPO("HEPNPolicy", venv, seed=0)  # the layout comes from the VecEnv; Table 1 settings
     # team episodes (not agent rows), every --eval-every rollouts of n_steps = 200 steps
-    callback = EvalCallback(eval_env, n_eval_episodes=4, eval_freq=args.eval_every * model.n_steps, log_path=str(out),
-                            best_model_save_path=str(out))
+    callback = EvalCallback(
+        eval_env,
+        n_eval_episodes=4,
+        eval_freq=args.eval_every * model.n_steps,
+        log_path=str(out),
+        best_model_save_path=str(out),
+    )
     model.learn(args.steps, callback=callback)
     model.save(out / "model.zip")
 

@@ -7,7 +7,6 @@ import torch
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
-
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

@@ -38,8 +38,14 @@ def _model(policy: str, task: str) -> HEPNPPO:
     """A freshly built (untrained) model with perturbed actor weights, cached per (policy, task)."""
     if (policy, task) not in _MODELS:
         venv = make_vec_env(task, 1, ENV_KWARGS[task], seed=0)
-        model = HEPNPPO(policy, venv, policy_kwargs=dict(layout=venv.layout, **POLICY_KWARGS[policy]),
-                        n_steps=8, seed=0, device="cpu")
+        model = HEPNPPO(
+            policy,
+            venv,
+            policy_kwargs=dict(layout=venv.layout, **POLICY_KWARGS[policy]),
+            n_steps=8,
+            seed=0,
+            device="cpu",
+        )
         _perturb(model.policy.actor, 0.3, seed=1)
         _MODELS[policy, task] = model
     return _MODELS[policy, task]

@@ -17,8 +17,9 @@ def random_orthogonal_np(rng: np.random.Generator, reflect: bool) -> np.ndarray:
     return q @ np.diag([1.0, -1.0]) if reflect else q
 
 
-def random_orthogonal(n: int, reflection: bool, dtype: torch.dtype = torch.float64,
-                      generator: torch.Generator | None = None) -> Tensor:
+def random_orthogonal(
+    n: int, reflection: bool, dtype: torch.dtype = torch.float64, generator: torch.Generator | None = None
+) -> Tensor:
     """A random element of O(n) with det = -1 (reflection) or +1 (rotation)."""
     Q, _ = torch.linalg.qr(torch.randn(n, n, dtype=torch.float64, generator=generator))
     if (torch.linalg.det(Q) < 0) != reflection:

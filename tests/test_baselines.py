@@ -251,7 +251,10 @@ def test_trains_and_round_trips(name: str, tmp_path) -> None:
 def test_registry_and_bad_arguments(venv_obs) -> None:
     venv, _ = venv_obs
     assert {name: HEPNPPO.policy_aliases[name] for name in BASELINES} == {
-        "EGNNPolicy": EGNNPolicy, "GNNPolicy": GNNPolicy, "ESPPolicy": ESPPolicy}
+        "EGNNPolicy": EGNNPolicy,
+        "GNNPolicy": GNNPolicy,
+        "ESPPolicy": ESPPolicy,
+    }
     with pytest.raises(ValueError):
         make_policy(EGNNPolicy, venv, n_layers=0)
     with pytest.raises(ValueError):

@@ -16,8 +16,14 @@ def _filled(cls: type[RolloutBuffer], seed: int = 0) -> RolloutBuffer:
     buffer = cls(N_STEPS, spaces.Box(-1, 1, (OBS,)), spaces.Box(-1, 1, (2,)), device="cpu", n_envs=N_ENVS)
     for _ in range(N_STEPS):
         values, log_probs = th.as_tensor(rng.normal(size=N_ENVS)), th.as_tensor(rng.normal(size=N_ENVS))
-        buffer.add(rng.normal(size=(N_ENVS, OBS)), rng.normal(size=(N_ENVS, 2)), rng.normal(size=N_ENVS),
-                   rng.random(N_ENVS) < 0.2, values, log_probs)
+        buffer.add(
+            rng.normal(size=(N_ENVS, OBS)),
+            rng.normal(size=(N_ENVS, 2)),
+            rng.normal(size=N_ENVS),
+            rng.random(N_ENVS) < 0.2,
+            values,
+            log_probs,
+        )
     buffer.compute_returns_and_advantage(th.as_tensor(rng.normal(size=N_ENVS)), np.zeros(N_ENVS, dtype=bool))
     return buffer
 

@@ -38,8 +38,14 @@ def _config(tmp_path, task="rendezvous", algo="hepn", **changes):
 
 
 def _cli(*args, cwd=ROOT, timeout=300, env=None):
-    return subprocess.run([sys.executable, "-m", "sb3_hepn", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+    return subprocess.run(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
+    )
 
 
 def test_train_eval_safe_eval_and_load(tmp_path):
@@ -77,7 +83,7 @@ def test_train_eval_safe_eval_and_load(tmp_path):
 
     session = onnxruntime.InferenceSession(str(tmp_path / "actor.onnx"))
     obs = np.random.default_rng(0).normal(size=(5, model.policy.layout.actor.size)).astype(np.float32)
-    obs[:, 4::model.policy.layout.actor.slot_dim] = 1.0  # every slot present
+    obs[:, 4 :: model.policy.layout.actor.slot_dim] = 1.0  # every slot present
     (onnx_action,) = session.run(None, {"observation": obs})
     import torch
 
@@ -85,9 +91,13 @@ def test_train_eval_safe_eval_and_load(tmp_path):
         np.testing.assert_allclose(onnx_action, model.policy.actor(torch.as_tensor(obs)).numpy(), atol=1e-5)
 
 
-@pytest.mark.parametrize("task,metrics", [("pursuit", ["capture_rate", "min_prey_distance_mean",
-                                                      "final_prey_distance_mean"]),
-                                          ("resource_collection", ["final_balance_mean", "collisions_mean"])])
+@pytest.mark.parametrize(
+    "task,metrics",
+    [
+        ("pursuit", ["capture_rate", "min_prey_distance_mean", "final_prey_distance_mean"]),
+        ("resource_collection", ["final_balance_mean", "collisions_mean"]),
+    ],
+)
 def test_mlp_train_and_task_metrics(tmp_path, task, metrics):
     config = _config(tmp_path, task=task, algo="mlp", policy="MlpPolicy", policy_kwargs={"net_arch": [32]})
     args = ["--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
@@ -100,10 +110,25 @@ def test_mlp_train_and_task_metrics(tmp_path, task, metrics):
 
 def test_kill_mid_run_then_resume(tmp_path):
     config = _config(tmp_path, n_timesteps=1920)
-    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"),
-            "--checkpoint-every", "192", "--no-progress"]
-    proc = subprocess.Popen([sys.executable, "-m", "sb3_hepn", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    args = [
+        "train",
+        "--task",
+        "rendezvous",
+        "--config",
+        str(config),
+        "--runs",
+        str(tmp_path / "runs"),
+        "--checkpoint-every",
+        "192",
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     ckpts = tmp_path / "runs" / "rendezvous" / "hepn_seed0" / "checkpoints"
     deadline = time.time() + 240
     while time.time() < deadline and len(list(ckpts.glob("ckpt_*.zip"))) < 2:
@@ -128,8 +153,14 @@ def test_kill_mid_run_then_resume(tmp_path):
 def test_ctrl_c_saves_a_checkpoint(tmp_path):
     config = _config(tmp_path, n_timesteps=10**6)
     args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
-    proc = subprocess.Popen([sys.executable, "-m", "sb3_hepn", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     csv_path = tmp_path / "runs" / "rendezvous" / "hepn_seed0" / "returns.csv"
     deadline = time.time() + 240
     while time.time() < deadline and (not csv_path.exists() or len(csv_path.read_text().splitlines()) < 3):
@@ -185,8 +216,11 @@ def test_malformed_config_is_one_line_exit_2(tmp_path, capsys, name, change, mes
         ("rendezvous_v0: {hepn: {n_timesteps: 10}, sac: {}}", ["--task", "rendezvous"], "unknown algo section 'sac'"),
         ("rendezvous_v0: {mlp: {n_timesteps: 10}}", ["--task", "rendezvous"], "no mapping for algo 'hepn'"),
         ("rendezvous_v0: {defaults: [1], hepn: {}}", ["--task", "rendezvous"], "defaults: expected a mapping"),
-        ("rendezvous_v0: {defaults: {n_epochz: 1}, hepn: {n_timesteps: 10}}", ["--task", "rendezvous"],
-         "unknown key 'n_epochz'"),
+        (
+            "rendezvous_v0: {defaults: {n_epochz: 1}, hepn: {n_timesteps: 10}}",
+            ["--task", "rendezvous"],
+            "unknown key 'n_epochz'",
+        ),
     ],
 )
 def test_malformed_files_and_names(tmp_path, capsys, text, args, message):
@@ -199,9 +233,25 @@ def test_malformed_files_and_names(tmp_path, capsys, text, args, message):
 
 def test_rl_zoo_names_and_overrides(tmp_path):
     config = _config(tmp_path)
-    args = ["train", "--env", "rendezvous_v0", "--config", str(config), "-n", "192", "-f", str(tmp_path / "logs"),
-            "--hyperparams", "n_epochs:1", "policy_kwargs:{hidden_dim: 8, message_dim: 4}", "learning_rate:lin_1e-3",
-            "--env-kwargs", "n_agents:2", "visual_range:1.5", "--no-progress"]
+    args = [
+        "train",
+        "--env",
+        "rendezvous_v0",
+        "--config",
+        str(config),
+        "-n",
+        "192",
+        "-f",
+        str(tmp_path / "logs"),
+        "--hyperparams",
+        "n_epochs:1",
+        "policy_kwargs:{hidden_dim: 8, message_dim: 4}",
+        "learning_rate:lin_1e-3",
+        "--env-kwargs",
+        "n_agents:2",
+        "visual_range:1.5",
+        "--no-progress",
+    ]
     assert main(args) == 0
     run = yaml.safe_load((tmp_path / "logs" / "rendezvous" / "hepn_seed0" / "config.yml").read_text())
     section = run["config"]["rendezvous_v0"]["hepn"]
@@ -210,14 +260,17 @@ def test_rl_zoo_names_and_overrides(tmp_path):
     assert run["env_kwargs"] == {**TINY["env_kwargs"], "n_agents": 2, "visual_range": 1.5}
 
 
-@pytest.mark.parametrize("extra,message", [
-    (["--hyperparams", "n_epochz:1"], "unknown key 'n_epochz'"),
-    (["--hyperparams", "n_epochs"], "expected key:value"),
-    (["--hyperparams", "n_epochs:1", "n_epochs:2"], "given twice"),
-    (["--hyperparams", "n_epochs:[1"], "not valid yaml"),
-    (["--hyperparams", "n_epochs:many"], "n_epochs: expected an integer"),
-    (["--env-kwargs", "n_agentz:3"], "unknown key 'n_agentz'"),
-])
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--hyperparams", "n_epochz:1"], "unknown key 'n_epochz'"),
+        (["--hyperparams", "n_epochs"], "expected key:value"),
+        (["--hyperparams", "n_epochs:1", "n_epochs:2"], "given twice"),
+        (["--hyperparams", "n_epochs:[1"], "not valid yaml"),
+        (["--hyperparams", "n_epochs:many"], "n_epochs: expected an integer"),
+        (["--env-kwargs", "n_agentz:3"], "unknown key 'n_agentz'"),
+    ],
+)
 def test_bad_overrides_are_one_line_exit_2(tmp_path, capsys, extra, message):
     args = ["train", "--task", "rendezvous", "--config", str(_config(tmp_path)), "--runs", str(tmp_path), *extra]
     assert main(args) == 2
@@ -229,8 +282,18 @@ def test_tensorboard_log_and_the_learning_curve(tmp_path):
     from sb3_hepn.run.training import plot_learning_curve, smoothing_window
 
     tb = tmp_path / "board"
-    args = ["train", "--task", "rendezvous", "--config", str(_config(tmp_path)), "-f", str(tmp_path / "runs"),
-            "--tensorboard-log", str(tb), "--no-progress"]
+    args = [
+        "train",
+        "--task",
+        "rendezvous",
+        "--config",
+        str(_config(tmp_path)),
+        "-f",
+        str(tmp_path / "runs"),
+        "--tensorboard-log",
+        str(tb),
+        "--no-progress",
+    ]
     assert main(args) == 0
     run = tmp_path / "runs" / "rendezvous" / "hepn_seed0"
     assert list(tb.rglob("events.out.tfevents.*")) and not (run / "tb").exists()
@@ -261,12 +324,23 @@ def test_defaults_are_shared_and_sections_win(tmp_path):
     from sb3_hepn.run.config import load_config
 
     path = tmp_path / "c.yml"
-    path.write_text(yaml.safe_dump({"pursuit_v0": {
-        "defaults": {"n_timesteps": 1000, "n_envs": 3, "env_kwargs": {"n_agents": 5, "capture_radius": 0.2},
-                     "policy_kwargs": {"log_std_init": -1.0}, "n_epochs": 2},
-        "hepn": {"n_envs": 2, "env_kwargs": {"n_agents": 3}, "policy_kwargs": {"n_clusters": 2}},
-        "mlp": {},
-    }}))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "pursuit_v0": {
+                    "defaults": {
+                        "n_timesteps": 1000,
+                        "n_envs": 3,
+                        "env_kwargs": {"n_agents": 5, "capture_radius": 0.2},
+                        "policy_kwargs": {"log_std_init": -1.0},
+                        "n_epochs": 2,
+                    },
+                    "hepn": {"n_envs": 2, "env_kwargs": {"n_agents": 3}, "policy_kwargs": {"n_clusters": 2}},
+                    "mlp": {},
+                }
+            }
+        )
+    )
     hepn, mlp = load_config(path, "pursuit", "hepn"), load_config(path, "pursuit", "mlp")
     assert (hepn.n_timesteps, hepn.n_envs, mlp.n_envs) == (1000, 2, 3)
     assert hepn.env_kwargs == {"n_agents": 3, "capture_radius": 0.2} and mlp.env_kwargs["n_agents"] == 5
@@ -340,8 +414,12 @@ def test_bad_arguments_fail_before_any_work(tmp_path, capsys):
         assert err.count("\n") == 1 and option in err and "zip" not in err.split(option)[0][-20:], err
     assert main(["export", "--model", str(zip_path), "--onnx", str(blocker / "a.onnx")]) == 2
     assert "--onnx" in capsys.readouterr().err
-    for args, option in ((["--seed", "-3"], "--seed"), (["-f", str(blocker)], "--log-folder"),
-                         (["-n", "0"], "--n-timesteps"), (["--checkpoint-every", "0"], "--checkpoint-every")):
+    for args, option in (
+        (["--seed", "-3"], "--seed"),
+        (["-f", str(blocker)], "--log-folder"),
+        (["-n", "0"], "--n-timesteps"),
+        (["--checkpoint-every", "0"], "--checkpoint-every"),
+    ):
         assert main(["train", "--task", "rendezvous", "--config", str(_config(tmp_path)), *args]) == 2
         assert option in capsys.readouterr().err
 
@@ -351,10 +429,12 @@ def test_table1_preset_sets_the_supplements_trainer_settings(tmp_path):
     from sb3_hepn.run.config import PRESETS, load_config
     from sb3_hepn.run.schema import ALGO_FIELDS
 
-    config = load_config(_config(tmp_path, n_steps=16, n_epochs=1, ent_coef=0.5), "rendezvous", "hepn",
-                         preset="table1")
-    assert (config.algo_kwargs["n_steps"], config.algo_kwargs["n_epochs"], config.algo_kwargs["ent_coef"]) == \
-        (200, 5, 0.01)
+    config = load_config(_config(tmp_path, n_steps=16, n_epochs=1, ent_coef=0.5), "rendezvous", "hepn", preset="table1")
+    assert (config.algo_kwargs["n_steps"], config.algo_kwargs["n_epochs"], config.algo_kwargs["ent_coef"]) == (
+        200,
+        5,
+        0.01,
+    )
     defaults = {k: p.default for k, p in inspect.signature(HEPNPPO.__init__).parameters.items()}
     for key, value in PRESETS["table1"].items():  # Table 1 is what HEPNPPO's own defaults are
         assert key in ALGO_FIELDS
@@ -374,8 +454,23 @@ def test_eval_on_another_team_size_with_the_same_weights(tmp_path, capsys):
     runs = str(tmp_path / "runs")
     for algo, changes in (("hepn", {}), ("mlp", {"policy": "MlpPolicy", "policy_kwargs": {"net_arch": [16]}})):
         config = _config(tmp_path, algo=algo, **changes)
-        assert main(["train", "--task", "rendezvous", "--algo", algo, "--config", str(config), "--runs", runs,
-                     "--no-progress"]) == 0
+        assert (
+            main(
+                [
+                    "train",
+                    "--task",
+                    "rendezvous",
+                    "--algo",
+                    algo,
+                    "--config",
+                    str(config),
+                    "--runs",
+                    runs,
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
     hepn, mlp = (tmp_path / "runs" / "rendezvous" / f"{algo}_seed0" / "model.zip" for algo in ("hepn", "mlp"))
     assert main(["eval", "--model", str(hepn), "--episodes", "3"]) == 0
     plain = json.loads((hepn.parent / "eval.json").read_text())
@@ -393,8 +488,13 @@ def test_eval_on_another_team_size_with_the_same_weights(tmp_path, capsys):
     assert main(["eval", "--model", str(mlp), "--episodes", "2", "--env-kwargs", "visual_range:2.5"]) == 0
 
     rng = np.random.default_rng(7)
-    bad = [("n_agents", ["0", "-3", "2.5", "x", "[1, 2]", str(10**7)]), ("visual_range", ["-1", "0", "x", "nan"]),
-           ("max_cycles", ["0", "-5", "1.5"]), ("render_mode", ["human"]), ("no_such_key", ["1"])]
+    bad = [
+        ("n_agents", ["0", "-3", "2.5", "x", "[1, 2]", str(10**7)]),
+        ("visual_range", ["-1", "0", "x", "nan"]),
+        ("max_cycles", ["0", "-5", "1.5"]),
+        ("render_mode", ["human"]),
+        ("no_such_key", ["1"]),
+    ]
     for _ in range(25):
         key, values = bad[rng.integers(len(bad))]
         value = values[rng.integers(len(values))]

@@ -25,8 +25,13 @@ from sb3_hepn.run.config import ConfigError, load_config
 from sb3_hepn.run.models import build_model
 from sb3_hepn.run.schema import ALGO_FIELDS, POLICY_FIELDS, ZOO_FIELDS, Field
 
-BASE = {"n_timesteps": 64, "n_envs": 1, "env_kwargs": {"n_agents": 2, "max_cycles": 8}, "n_steps": 8,
-        "policy_kwargs": {"hidden_dim": 8, "message_dim": 4}}
+BASE = {
+    "n_timesteps": 64,
+    "n_envs": 1,
+    "env_kwargs": {"n_agents": 2, "max_cycles": 8},
+    "n_steps": 8,
+    "policy_kwargs": {"hidden_dim": 8, "message_dim": 4},
+}
 WRONG_TYPES = ["five", "", [1], {"a": 1}, True, False, "lin_x", "1.0"]
 
 
@@ -103,8 +108,11 @@ def _cases(seed: int, n: int):
     rng = random.Random(seed)
     # expert and imitation_coef are valid only together: tests/test_expert_guidance.py generates those
     paired = ("partition_coef", "expert", "imitation_coef")
-    fields = [("algo", k, f) for k, f in ALGO_FIELDS.items() if k not in paired] + \
-             [("zoo", k, f) for k, f in ZOO_FIELDS.items()] + [("policy", k, f) for k, f in POLICY_FIELDS.items()]
+    fields = (
+        [("algo", k, f) for k, f in ALGO_FIELDS.items() if k not in paired]
+        + [("zoo", k, f) for k, f in ZOO_FIELDS.items()]
+        + [("policy", k, f) for k, f in POLICY_FIELDS.items()]
+    )
     for _ in range(n):
         where, key, field = rng.choice(fields)
         good = rng.random() < 0.4
@@ -128,12 +136,31 @@ def _write(tmp_path, section, algo: str):
 
 
 def test_every_constructor_argument_has_a_declared_field() -> None:
-    harness = {"self", "policy", "env", "policy_kwargs", "verbose", "seed", "device", "tensorboard_log",
-               "_init_setup_model", "rollout_buffer_class", "rollout_buffer_kwargs"}
+    harness = {
+        "self",
+        "policy",
+        "env",
+        "policy_kwargs",
+        "verbose",
+        "seed",
+        "device",
+        "tensorboard_log",
+        "_init_setup_model",
+        "rollout_buffer_class",
+        "rollout_buffer_kwargs",
+    }
     for name in inspect.signature(HEPNPPO.__init__).parameters:
         assert name in ALGO_FIELDS or name in harness, name
-    built_by_harness = {"self", "observation_space", "action_space", "lr_schedule", "layout", "critic_lr_schedule",
-                        "use_sde", "kwargs"}
+    built_by_harness = {
+        "self",
+        "observation_space",
+        "action_space",
+        "lr_schedule",
+        "layout",
+        "critic_lr_schedule",
+        "use_sde",
+        "kwargs",
+    }
     for spec in ALGOS.values():
         for cls in inspect.getmro(spec.policy_class):
             if "__init__" in vars(cls) and cls.__module__.startswith("sb3_hepn"):
@@ -173,8 +200,7 @@ def _check_acts(model) -> None:
     local = model.policy.predict_local(obs[:, model.policy.layout.actor_slice])
     np.testing.assert_allclose(local, actions, atol=1e-6)
     with th.no_grad():
-        evaluation = model.policy.evaluate_actions_normalized(model.policy.obs_to_tensor(obs)[0],
-                                                              th.as_tensor(actions))
+        evaluation = model.policy.evaluate_actions_normalized(model.policy.obs_to_tensor(obs)[0], th.as_tensor(actions))
     means = evaluation.mean_actions.numpy()
     assert means.shape == (rows, 2) and np.isfinite(means).all()
     if not isinstance(model.policy, GCSPolicy):
@@ -212,8 +238,10 @@ def test_generated_malformed_files_are_one_line_exit_2(tmp_path, capsys, seed) -
         lambda: rng.integers(0, 256, rng.integers(1, 400), dtype=np.uint8).tobytes(),
         lambda: b"rendezvous_v0:\n  hepn: {n_timesteps: 10, note: '" + bytes([0xC3, 0x28]) + b"'}\n",
         lambda: ("a: " + "[" * int(rng.integers(40, 3000)) + "]" * 3000).encode(),
-        lambda: f"rendezvous_v0:\n  hepn:\n    n_timesteps: 10\n    n_steps: {rng.integers(1, 9)}\n"
-                "    n_steps: 4\n".encode(),
+        lambda: (
+            f"rendezvous_v0:\n  hepn:\n    n_timesteps: 10\n    n_steps: {rng.integers(1, 9)}\n"
+            "    n_steps: 4\n".encode()
+        ),
         lambda: f"rendezvous_v0: !!python/object/apply:os.system ['touch {marker}']\n".encode(),
         lambda: b"rendezvous_v0:\n  hepn: !!python/name:os.system\n",
         lambda: rng.choice(["- 1\n- 2\n", "42\n", "'text'\n", "null\n", "{}\n: x\n"]).encode(),
@@ -229,8 +257,10 @@ def test_generated_malformed_files_are_one_line_exit_2(tmp_path, capsys, seed) -
 
 
 def test_resource_limits_fail_fast(tmp_path) -> None:
-    for changes, message in (({"n_envs": 1024, "env_kwargs": {"n_agents": 100}}, "rows"),
-                             ({"n_steps": 1_000_000, "n_envs": 64}, "GB")):
+    for changes, message in (
+        ({"n_envs": 1024, "env_kwargs": {"n_agents": 100}}, "rows"),
+        ({"n_steps": 1_000_000, "n_envs": 64}, "GB"),
+    ):
         section = {**BASE, **changes}
         with pytest.raises(ConfigError, match=message):
             load_config(_write(tmp_path, section, "hepn"), "rendezvous", "hepn")

@@ -54,8 +54,10 @@ def test_controller_rejects_bad_states_and_mismatched_envs():
         ctrl.act(state["agent_positions"], state["agent_velocities"].ravel())
     with pytest.raises(ValueError, match="prey_position"):
         ctrl.act(**state, prey_position=np.zeros(2))
-    rc = Controller(_model("HEPNPolicy", "resource_collection"),
-                    make_parallel_env("resource_collection", **ENV_KWARGS["resource_collection"]))
+    rc = Controller(
+        _model("HEPNPolicy", "resource_collection"),
+        make_parallel_env("resource_collection", **ENV_KWARGS["resource_collection"]),
+    )
     rc_state = _state("resource_collection", 0)
     rc_state.pop("pool_positions")
     with pytest.raises(ValueError, match="pool_positions"):
@@ -114,8 +116,13 @@ def test_from_onnx_runs_without_importing_torch(tmp_path):
         "assert a.shape == (5, 2), a.shape\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                         cwd=Path(__file__).resolve().parents[1])
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert out.returncode == 0, out.stderr
 
 

@@ -33,7 +33,8 @@ def controllers(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Controlle
     """Torch controllers of both tasks and the ONNX controller of Rendezvous."""
     onnx = export_actor_onnx(_model("HEPNPolicy", "rendezvous"), tmp_path_factory.mktemp("onnx") / "actor.onnx")
     return {task: _torch_controller(task) for task in ("rendezvous", "resource_collection")} | {
-        "onnx": Controller.from_onnx(onnx, "rendezvous", ENV_KWARGS["rendezvous"], seed=0)}
+        "onnx": Controller.from_onnx(onnx, "rendezvous", ENV_KWARGS["rendezvous"], seed=0)
+    }
 
 
 def _task(ctrl: Controller) -> str:
@@ -66,10 +67,18 @@ def _shape_of(ctrl: Controller, key: str) -> tuple[int, ...]:
     return (ctrl.n_agents, 2) if key in AGENT_KEYS else (ENV_KWARGS[_task(ctrl)][ENTITY_SHAPES[key]], 2)
 
 
-NON_NUMERIC = [lambda v: "1.0", lambda v: np.array(v, dtype=object), lambda v: {"x": v}, lambda v: [[1.0, 2.0], [3.0]],
-               lambda v: np.asarray(v) > 0, lambda v: np.asarray(v).astype(str), lambda v: b"\x00\x01",
-               lambda v: np.full(np.shape(v), np.datetime64("2024-01-01")), lambda v: [None] * len(v),
-               lambda v: np.array([10**30] * len(v))]
+NON_NUMERIC = [
+    lambda v: "1.0",
+    lambda v: np.array(v, dtype=object),
+    lambda v: {"x": v},
+    lambda v: [[1.0, 2.0], [3.0]],
+    lambda v: np.asarray(v) > 0,
+    lambda v: np.asarray(v).astype(str),
+    lambda v: b"\x00\x01",
+    lambda v: np.full(np.shape(v), np.datetime64("2024-01-01")),
+    lambda v: [None] * len(v),
+    lambda v: np.array([10**30] * len(v)),
+]
 
 
 def _mutated(kind: str, ctrl: Controller, rng: np.random.Generator) -> tuple[dict[str, Any], str | None, bool]:
@@ -124,8 +133,9 @@ def _check_commands(ctrl: Controller, commands: np.ndarray) -> None:
     assert np.isfinite(commands).all() and (commands >= ctrl.low).all() and (commands <= ctrl.high).all()
 
 
-def _act(ctrl: Controller, kwargs: dict[str, Any], name: str | None, may_succeed: bool,
-         deterministic: bool = True) -> bool:
+def _act(
+    ctrl: Controller, kwargs: dict[str, Any], name: str | None, may_succeed: bool, deterministic: bool = True
+) -> bool:
     """One call: a ValueError naming ``name``, or valid commands where they may come; True if commands came."""
     try:
         commands = ctrl.act(**kwargs, deterministic=deterministic)
@@ -242,8 +252,11 @@ def test_headings_and_initial_heading_are_checked():
             ctrl.reset_headings(bad)
     for bad in ((np.inf, 0.0), (np.nan, 1.0), (0.0, 0.0), (1j, 0.0), "x"):
         with pytest.raises(ValueError, match="initial_heading"):
-            Controller(_model("HEPNPolicy", "rendezvous"), make_parallel_env("rendezvous", **ENV_KWARGS["rendezvous"]),
-                       initial_heading=bad)
+            Controller(
+                _model("HEPNPolicy", "rendezvous"),
+                make_parallel_env("rendezvous", **ENV_KWARGS["rendezvous"]),
+                initial_heading=bad,
+            )
     assert np.isfinite(ctrl.headings).all()
 
 

@@ -28,36 +28,70 @@ N_CASES = 300
 # argument -> kind (the generators below know each kind's documented range)
 # ("int", low, high, largest value drawn as valid): large agent counts cost O(N^2) memory, so the
 # valid draws of n_agents stop at 32 and its upper end is tested once, below
-ENGINE = {"n_agents": ("int", 1, 1024, 32), "max_cycles": ("int", 1, 10**6, 10**6), "dt": ("positive",),
-          "v_max": ("speed",),
-          "visual_range": ("range",), "max_neighbours": ("optional_int", 1, 1024, 40),
-          "spawn": ("choice", ("disc", "half_plane")), "spawn_radius": ("positive",),
-          "spawn_angle": ("signed",), "render_mode": ("render",)}
+ENGINE = {
+    "n_agents": ("int", 1, 1024, 32),
+    "max_cycles": ("int", 1, 10**6, 10**6),
+    "dt": ("positive",),
+    "v_max": ("speed",),
+    "visual_range": ("range",),
+    "max_neighbours": ("optional_int", 1, 1024, 40),
+    "spawn": ("choice", ("disc", "half_plane")),
+    "spawn_radius": ("positive",),
+    "spawn_angle": ("signed",),
+    "render_mode": ("render",),
+}
 SPECS = {
     "rendezvous": {**ENGINE, "action_penalty": ("non_negative",)},
-    "pursuit": {**ENGINE, "prey_speed": ("prey_speed",), "prey_policy": ("choice", ("flee", "random", "static")),
-                "prey_sense_range": ("range",), "capture_radius": ("positive",), "terminate_on_capture": ("bool",),
-                "prey_visual_range": ("range",)},
-    "resource_collection": {**ENGINE, "n_pools": ("int", 1, 1024, 1024), "n_obstacles": ("int", 0, 1024, 1024),
-                            "pool_radius": ("positive",), "collision_radius": ("positive",),
-                            "collision_penalty": ("non_negative",), "balance_penalty": ("non_negative",),
-                            "pool_visual_range": ("range",)},
+    "pursuit": {
+        **ENGINE,
+        "prey_speed": ("prey_speed",),
+        "prey_policy": ("choice", ("flee", "random", "static")),
+        "prey_sense_range": ("range",),
+        "capture_radius": ("positive",),
+        "terminate_on_capture": ("bool",),
+        "prey_visual_range": ("range",),
+    },
+    "resource_collection": {
+        **ENGINE,
+        "n_pools": ("int", 1, 1024, 1024),
+        "n_obstacles": ("int", 0, 1024, 1024),
+        "pool_radius": ("positive",),
+        "collision_radius": ("positive",),
+        "collision_penalty": ("non_negative",),
+        "balance_penalty": ("non_negative",),
+        "pool_visual_range": ("range",),
+    },
 }
 POSITION_ARGS = {"spawn_radius", "max_cycles", "dt", "v_max"}
 
 
 def _defaults(task: str) -> dict:
     env_class = type(make_parallel_env(task, n_agents=1))
-    params = {**inspect.signature(env_class.__mro__[1].__init__).parameters,
-              **inspect.signature(env_class.__init__).parameters}
+    params = {
+        **inspect.signature(env_class.__mro__[1].__init__).parameters,
+        **inspect.signature(env_class.__init__).parameters,
+    }
     return {name: p.default for name, p in params.items() if name in SPECS[task]}
 
 
 DEFAULTS = {task: _defaults(task) for task in TASKS}
 
 # ---------------------------------------------------------------------- labelled value pools
-WRONG_TYPES = ["1.0", "", None, True, False, np.bool_(True), 1 + 0j, np.complex128(2.0), [1.0], (1.0,), {"a": 1},
-               b"1", object()]
+WRONG_TYPES = [
+    "1.0",
+    "",
+    None,
+    True,
+    False,
+    np.bool_(True),
+    1 + 0j,
+    np.complex128(2.0),
+    [1.0],
+    (1.0,),
+    {"a": 1},
+    b"1",
+    object(),
+]
 
 
 def _positive(rng: np.random.Generator) -> object:
@@ -104,8 +138,20 @@ def _int_pool(low: int, high: int, largest: int) -> tuple[Callable, Callable]:
         return np.int64(value) if pick == 2 else (np.int32(value) if pick == 3 else value)
 
     def invalid(rng):
-        return [low - 1, high + 1, float(low + 1), 2.5, str(low), True, None, 10**400, 3 + 0j,
-                np.float64(low + 1), np.bool_(False), [low]][rng.integers(12)]
+        return [
+            low - 1,
+            high + 1,
+            float(low + 1),
+            2.5,
+            str(low),
+            True,
+            None,
+            10**400,
+            3 + 0j,
+            np.float64(low + 1),
+            np.bool_(False),
+            [low],
+        ][rng.integers(12)]
 
     return valid, invalid
 
@@ -136,8 +182,9 @@ def _range(rng: np.random.Generator) -> object:
 
 
 def _signed(rng: np.random.Generator) -> object:
-    return [0, -LIMIT, LIMIT, float(rng.uniform(-10, 10)), float(rng.uniform(-LIMIT, LIMIT)),
-            np.float32(1.5)][rng.integers(6)]
+    return [0, -LIMIT, LIMIT, float(rng.uniform(-10, 10)), float(rng.uniform(-LIMIT, LIMIT)), np.float32(1.5)][
+        rng.integers(6)
+    ]
 
 
 def _not_signed(rng: np.random.Generator) -> object:
@@ -185,14 +232,20 @@ def _pools(kind: tuple) -> tuple[Callable, Callable]:
     if name == "render":  # "human" opens a figure every step: left to the rendering tests
         return _choice_pool(("rgb_array",), none_ok=True)
     if name == "prey_speed":  # None is its documented default
+
         def not_prey_speed(rng):
             value = _not_non_negative(rng)
             return "None" if value is None else value
 
         return (lambda rng: None if rng.random() < 0.3 else _non_negative(rng)), not_prey_speed
-    return {"positive": (_positive, _not_positive), "non_negative": (_non_negative, _not_non_negative),
-            "speed": (_speed, _not_speed), "range": (_range, _not_positive), "signed": (_signed, _not_signed),
-            "bool": (_bool, _not_bool)}[name]
+    return {
+        "positive": (_positive, _not_positive),
+        "non_negative": (_non_negative, _not_non_negative),
+        "speed": (_speed, _not_speed),
+        "range": (_range, _not_positive),
+        "signed": (_signed, _not_signed),
+        "bool": (_bool, _not_bool),
+    }[name]
 
 
 # ---------------------------------------------------------------------- the derived limits
@@ -211,8 +264,11 @@ def _bounds(task: str, kwargs: dict) -> dict[str, float]:
         out["reward"] = out["agent"] + out["prey"]
     else:
         collisions = n * (n - 1) / 2 + n * int(arg["n_obstacles"])
-        out["reward"] = (n * (out["agent"] + start) + float(arg["collision_penalty"]) * collisions
-                         + float(arg["balance_penalty"]) * int(arg["n_pools"]) * n)
+        out["reward"] = (
+            n * (out["agent"] + start)
+            + float(arg["collision_penalty"]) * collisions
+            + float(arg["balance_penalty"]) * int(arg["n_pools"]) * n
+        )
     return out
 
 
@@ -224,8 +280,11 @@ def _exceeded(task: str, kwargs: dict) -> list[set[str]]:
     if task == "pursuit" and bounds["prey"] > LIMIT:
         out.append(POSITION_ARGS | {"prey_speed"})
     if bounds["reward"] > REWARD_LIMIT:
-        out.append(POSITION_ARGS | {"n_agents", "action_penalty"} if task == "rendezvous" else
-                   POSITION_ARGS | {"n_agents", "n_pools", "n_obstacles", "collision_penalty", "balance_penalty"})
+        out.append(
+            POSITION_ARGS | {"n_agents", "action_penalty"}
+            if task == "rendezvous"
+            else POSITION_ARGS | {"n_agents", "n_pools", "n_obstacles", "collision_penalty", "balance_penalty"}
+        )
     return out
 
 
@@ -293,8 +352,12 @@ def test_constructor_configs(task):
 
 def test_size_limits_at_their_boundaries():
     make_parallel_env("rendezvous", n_agents=1024, max_cycles=1)
-    for task, name, value in (("rendezvous", "n_agents", 1025), ("rendezvous", "max_cycles", 10**6 + 1),
-                              ("resource_collection", "n_pools", 1025), ("resource_collection", "n_obstacles", 1025)):
+    for task, name, value in (
+        ("rendezvous", "n_agents", 1025),
+        ("rendezvous", "max_cycles", 10**6 + 1),
+        ("resource_collection", "n_pools", 1025),
+        ("resource_collection", "n_obstacles", 1025),
+    ):
         with pytest.raises(ValueError, match=f"^{name} must be an integer in"):
             make_parallel_env(task, **{"n_agents": 2, name: value})
     make_parallel_env("resource_collection", n_agents=2, n_pools=1024, n_obstacles=1024).reset(seed=0)
@@ -302,8 +365,12 @@ def test_size_limits_at_their_boundaries():
 
 # ---------------------------------------------------------------------- reset options
 def _small_env(task: str, rng: np.random.Generator):
-    kwargs = dict(n_agents=int(rng.integers(1, 5)), max_cycles=int(rng.integers(1, 60)),
-                  v_max=tuple(rng.uniform(0.2, 2.0, 2)), spawn_radius=float(rng.uniform(0.1, 3.0)))
+    kwargs = dict(
+        n_agents=int(rng.integers(1, 5)),
+        max_cycles=int(rng.integers(1, 60)),
+        v_max=tuple(rng.uniform(0.2, 2.0, 2)),
+        spawn_radius=float(rng.uniform(0.1, 3.0)),
+    )
     if task == "resource_collection":
         kwargs.update(n_pools=int(rng.integers(1, 4)), n_obstacles=int(rng.integers(0, 3)))
     if task == "pursuit":
@@ -389,8 +456,11 @@ def test_reset_options(task):
                     options[key], bad = _invalid_option(env, key, rng), bad | {key}
                 else:
                     options[key] = _valid_option(env, key, rng)
-            unknown = [k for k in ("options", "teleport", 7, "prey_position", "pool_positions") if
-                       k not in env.accepted_options and rng.random() < 0.15]
+            unknown = [
+                k
+                for k in ("options", "teleport", 7, "prey_position", "pool_positions")
+                if k not in env.accepted_options and rng.random() < 0.15
+            ]
             options.update(dict.fromkeys(unknown, 1))
         if options is None:  # None is the documented "no options"
             bad = set()
@@ -432,9 +502,22 @@ def _valid_action(env, rng: np.random.Generator) -> object:
 
 
 def _invalid_action(rng: np.random.Generator) -> object:
-    return [np.zeros(3), np.zeros((1, 2)), np.zeros(()), np.zeros((2, 1)), np.array([0.5 + 1j, 0.0]),
-            np.array([np.nan, 0.0]), np.array([0.0, -np.inf]), ["left", "up"], None, [0.0, [1.0]],
-            np.array([True, False]), "00", {"x": 0.0}, np.array([1.0, np.nan], dtype=np.float32)][rng.integers(14)]
+    return [
+        np.zeros(3),
+        np.zeros((1, 2)),
+        np.zeros(()),
+        np.zeros((2, 1)),
+        np.array([0.5 + 1j, 0.0]),
+        np.array([np.nan, 0.0]),
+        np.array([0.0, -np.inf]),
+        ["left", "up"],
+        None,
+        [0.0, [1.0]],
+        np.array([True, False]),
+        "00",
+        {"x": 0.0},
+        np.array([1.0, np.nan], dtype=np.float32),
+    ][rng.integers(14)]
 
 
 @pytest.mark.parametrize("task", TASKS)
@@ -470,8 +553,11 @@ def test_action_dicts(task):
         except (ValueError, TypeError) as exc:
             message = str(exc)
             assert offending, f"case {case}: valid actions rejected: {actions!r}: {message}"
-            named = message.startswith("actions must be a dict") if "*" in offending else \
-                any(repr(x) in message for x in offending)
+            named = (
+                message.startswith("actions must be a dict")
+                if "*" in offending
+                else any(repr(x) in message for x in offending)
+            )
             assert named, f"case {case}: {message} does not name one of {offending}"
             assert env.timestep == timestep and np.array_equal(env.agent_positions, positions)  # nothing moved
             outcomes["rejected"] += 1

@@ -142,8 +142,9 @@ def test_dynamics_clip_and_heading(rng):
 def test_prey_flees_from_near_pursuers(rng):
     env = make_parallel_env("pursuit", n_agents=3, prey_sense_range=1.0, prey_speed=0.5, dt=0.1)
     for trial in range(10):
-        env.reset(seed=trial, options={"agent_positions": rng.uniform(-1, 1, (3, 2)),
-                                       "prey_position": rng.uniform(-1, 1, 2)})
+        env.reset(
+            seed=trial, options={"agent_positions": rng.uniform(-1, 1, (3, 2)), "prey_position": rng.uniform(-1, 1, 2)}
+        )
         prey0 = env.prey_position.copy()
         env.step(dict.fromkeys(env.agents, np.zeros(2)))
         away = prey0 - env.agent_positions
@@ -187,8 +188,12 @@ def _reference_slots(env, i, global_view=False):
     nodes = [("agent", env.agent_positions[j], env.agent_velocities[j]) for j in others]
     nodes += [("empty", None, None)] * (layout.slot_types.count("agent") - len(nodes))
     nodes += list(zip(env.entity_types, env.entity_positions, env.entity_velocities))
-    ranges = {"agent": env.visual_range, "obstacle": env.visual_range,
-              "prey": getattr(env, "prey_visual_range", None), "pool": getattr(env, "pool_visual_range", None)}
+    ranges = {
+        "agent": env.visual_range,
+        "obstacle": env.visual_range,
+        "prey": getattr(env, "prey_visual_range", None),
+        "pool": getattr(env, "pool_visual_range", None),
+    }
     h = env.agent_headings[i]
     x = env.agent_positions[i]
     pool_d = [np.linalg.norm(p - x) for t, p, _ in nodes if t == "pool"]
@@ -236,8 +241,10 @@ def test_observation_matches_reference(task, global_view, max_neighbours, rng):
 
 def test_agent_outside_visual_range_does_not_change_observation(rng):
     env = make_parallel_env("rendezvous", n_agents=4, visual_range=1.0)
-    start = {"agent_positions": np.array([[0.0, 0.0], [0.5, 0.0], [5.0, 5.0], [0.0, -0.4]]),
-             "agent_headings": np.array([[1.0, 0.0]] * 4)}
+    start = {
+        "agent_positions": np.array([[0.0, 0.0], [0.5, 0.0], [5.0, 5.0], [0.0, -0.4]]),
+        "agent_headings": np.array([[1.0, 0.0]] * 4),
+    }
     obs, _ = env.reset(seed=0, options=start)
     moved = dict(start, agent_positions=start["agent_positions"] + np.array([[0, 0], [0, 0], [-1.5, 2.0], [0, 0]]))
     obs_moved, _ = env.reset(seed=0, options=moved)
@@ -267,8 +274,14 @@ def test_rotating_a_configuration_rotates_the_next_step(task, reflect, max_neigh
             keys = ["agent_positions", "agent_velocities", "agent_headings", *entity_keys]
             env.reset(seed=trial, options={k: options[k] for k in keys})
             obs, rewards, *_ = env.step(dict(zip(env.agents, act)))
-            results.append((env.agent_positions.copy(), env.entity_positions.copy(), rewards["agent_0"],
-                            np.stack(list(obs.values()))))
+            results.append(
+                (
+                    env.agent_positions.copy(),
+                    env.entity_positions.copy(),
+                    rewards["agent_0"],
+                    np.stack(list(obs.values())),
+                )
+            )
         (x0, e0, r0, o0), (x1, e1, r1, o1) = results
         np.testing.assert_allclose(x1, x0 @ q.T + t, atol=1e-9)
         np.testing.assert_allclose(e1, e0 @ q.T + t, atol=1e-9)
@@ -293,7 +306,7 @@ def test_nearest_neighbour_rows_permute_with_the_agents(task, rng):
         relabelled = {k: (np.asarray(v)[perm] if k.startswith("agent") else v) for k, v in start.items()}
         rows = [np.stack(list(env.reset(seed=trial, options=options)[0].values())) for options in (start, relabelled)]
         np.testing.assert_array_equal(rows[1], rows[0][perm])
-        counts.append(rows[0][:, 4::env.observation_layout.slot_dim][:, :3].sum(1))  # present agent slots per row
+        counts.append(rows[0][:, 4 :: env.observation_layout.slot_dim][:, :3].sum(1))  # present agent slots per row
     assert np.min(counts) < 3 <= np.max(counts)  # both full and partly empty rows were tested
 
 
@@ -428,12 +441,15 @@ def test_start_positions_may_lie_anywhere_within_the_start_bound(task, rng):
 AGENT_KEYS = ("agent_positions", "agent_velocities", "agent_headings")
 
 
-@pytest.mark.parametrize("task,kwargs,task_keys,required", [
-    ("rendezvous", {}, (), ()),
-    ("pursuit", {}, ("prey_position", "prey_velocity"), ("prey_position",)),
-    ("resource_collection", {}, ("pool_positions", "obstacle_positions"), ("pool_positions", "obstacle_positions")),
-    ("resource_collection", {"n_obstacles": 0}, ("pool_positions", "obstacle_positions"), ("pool_positions",)),
-])
+@pytest.mark.parametrize(
+    "task,kwargs,task_keys,required",
+    [
+        ("rendezvous", {}, (), ()),
+        ("pursuit", {}, ("prey_position", "prey_velocity"), ("prey_position",)),
+        ("resource_collection", {}, ("pool_positions", "obstacle_positions"), ("pool_positions", "obstacle_positions")),
+        ("resource_collection", {"n_obstacles": 0}, ("pool_positions", "obstacle_positions"), ("pool_positions",)),
+    ],
+)
 def test_accepted_options_and_required_state(task, kwargs, task_keys, required, rng):
     env = make_parallel_env(task, n_agents=3, visual_range=10.0, **kwargs)
     assert env.accepted_options == AGENT_KEYS + task_keys

@@ -15,8 +15,13 @@ from sb3_hepn.run.models import build_model
 from tests.mappo_helpers import collect
 
 TASK = "resource_collection"
-GUIDED = {"expert": "reactive_assign_and_go", "imitation_coef": 2.0, "n_envs": 2, "n_steps": 8,
-          "env_kwargs": {"n_agents": 3, "max_cycles": 20}}
+GUIDED = {
+    "expert": "reactive_assign_and_go",
+    "imitation_coef": 2.0,
+    "n_envs": 2,
+    "n_steps": 8,
+    "env_kwargs": {"n_agents": 3, "max_cycles": 20},
+}
 
 
 def _model(algo: str = "hepn", **overrides):
@@ -55,8 +60,14 @@ def test_each_expert_labels_rows_with_its_scripted_policys_commands_on_the_state
         env = make_parallel_env(TASK, n_agents=n, n_obstacles=int(rng.integers(0, 4)))
         env.reset(seed=int(rng.integers(10_000)))
         near_pools = env.pool_positions[rng.integers(env.n_pools, size=n)] + rng.uniform(-0.3, 0.3, (n, 2))
-        env.reset(seed=0, options={"agent_positions": near_pools, "pool_positions": env.pool_positions,
-                                   "obstacle_positions": env.obstacle_positions})
+        env.reset(
+            seed=0,
+            options={
+                "agent_positions": near_pools,
+                "pool_positions": env.pool_positions,
+                "obstacle_positions": env.obstacle_positions,
+            },
+        )
         labels = {}
         for name, (_, policy, arguments) in EXPERTS.items():
             labels[name] = ObservationExpert(name, env, ObservationLayout(env.observation_layout))(env.observation_rows)
@@ -109,7 +120,8 @@ def test_expert_settings_are_checked(rng) -> None:
         if task == TASK and rng.random() < 0.3:
             overrides["env_kwargs"] = {"pool_visual_range": 1.0}
         valid = (expert is None and coef == 0.0) or (
-            expert in EXPERTS and EXPERTS[expert][0] == task and 0 < coef <= 1e6 and "env_kwargs" not in overrides)
+            expert in EXPERTS and EXPERTS[expert][0] == task and 0 < coef <= 1e6 and "env_kwargs" not in overrides
+        )
         if valid:
             load_config(default_config(task), task, "hepn", overrides)
             continue

@@ -50,8 +50,9 @@ def _rows(venv, steps: int = 3, seed: int = 0) -> th.Tensor:
 
 def _model(venv, **kwargs) -> HEPNPPO:
     policy_kwargs = {**SMALL, **kwargs.pop("policy_kwargs", {})}
-    return HEPNPPO("GCSPolicy", venv, n_steps=8, seed=0, policy_kwargs=dict(layout=venv.layout, **policy_kwargs),
-                   **kwargs)
+    return HEPNPPO(
+        "GCSPolicy", venv, n_steps=8, seed=0, policy_kwargs=dict(layout=venv.layout, **policy_kwargs), **kwargs
+    )
 
 
 def _dense_generator(policy: GCSPolicy, seed: int = 0) -> None:
@@ -99,7 +100,7 @@ def _random_dags(count: int, n: int, p: float, gen: th.Generator) -> th.Tensor:
     """Random DAGs: upper-triangular Bernoulli edges under a random relabelling of the agents."""
     upper = th.triu((th.rand(count, n, n, generator=gen) < p).double(), 1)
     perm = th.stack([th.randperm(n, generator=gen) for _ in range(count)])
-    p_mat = th.eye(n, dtype=th.float64)[perm]                                  # (count, n, n) permutations
+    p_mat = th.eye(n, dtype=th.float64)[perm]  # (count, n, n) permutations
     return p_mat @ upper @ p_mat.transpose(-1, -2)
 
 
@@ -126,12 +127,12 @@ def test_structures_of_random_graphs_are_acyclic_within_the_bound(n: int) -> Non
             structure, level = acyclic_structure(edges, max_depth, w)
             assert is_acyclic(structure).all()
             assert (dag_depth(structure) <= max_depth).all()
-            assert ((structure == 0) | (edges == 1)).all()             # only edges of the sample
+            assert ((structure == 0) | (edges == 1)).all()  # only edges of the sample
             assert level.min() >= 0 and level.max() <= max_depth - 1
             kept = structure.bool()
             assert (level[..., :, None] < level[..., None, :])[kept].all()
         if max_depth > 1:
-            assert structure.sum() > 0.1 * edges.sum()                  # not emptied
+            assert structure.sum() > 0.1 * edges.sum()  # not emptied
 
 
 def test_dags_within_the_bound_are_kept_whole_and_cycles_are_cut_at_the_weakest_edge() -> None:
@@ -167,10 +168,10 @@ def dag_depth_levels(dags: th.Tensor) -> th.Tensor:
 
 def test_priority_order_is_a_strict_total_order() -> None:
     gen = th.Generator().manual_seed(2)
-    priority = th.randint(0, 3, (400, 5), generator=gen).double()           # many ties
+    priority = th.randint(0, 3, (400, 5), generator=gen).double()  # many ties
     order = priority_order(priority)
     assert th.equal(order + order.transpose(-1, -2), 1 - th.eye(5, dtype=th.float64).expand(400, 5, 5))
-    assert is_acyclic(order).all() and (dag_depth(order) == 5).all()          # a chain through all agents
+    assert is_acyclic(order).all() and (dag_depth(order) == 5).all()  # a chain through all agents
 
 
 def test_dagness_and_depth_losses() -> None:
@@ -178,9 +179,11 @@ def test_dagness_and_depth_losses() -> None:
     dags = _random_dags(200, 5, 0.7, gen) * th.rand(200, 5, 5, generator=gen, dtype=th.float64)
     th.testing.assert_close(dagness(dags), th.zeros(200, dtype=th.float64), atol=1e-12, rtol=0)
     probs = th.rand(200, 5, 5, generator=gen, dtype=th.float64) * (1 - th.eye(5, dtype=th.float64))
-    sq = probs * probs                                                         # the series of NOTEARS' h
-    series = sum(th.linalg.matrix_power(sq, k).diagonal(dim1=-2, dim2=-1).sum(-1) / float(math.factorial(k))
-                 for k in range(1, 25))
+    sq = probs * probs  # the series of NOTEARS' h
+    series = sum(
+        th.linalg.matrix_power(sq, k).diagonal(dim1=-2, dim2=-1).sum(-1) / float(math.factorial(k))
+        for k in range(1, 25)
+    )
     th.testing.assert_close(dagness(probs), series, rtol=1e-10, atol=1e-12)
     assert (dagness(probs) > 0).all()
     # depth: the walks of D edges, per agent; 0 exactly for 0/1 DAGs no deeper than D
@@ -218,18 +221,23 @@ def test_policy_dags_are_acyclic_and_within_the_depth_bound(task: str) -> None:
     model = _model(venv, policy_kwargs=dict(max_depth=2))
     policy = model.policy
     _dense_generator(policy)
-    obs = th.cat([_rows(venv, steps=s, seed=s) for s in range(1, 26)])        # 100 team states
+    obs = th.cat([_rows(venv, steps=s, seed=s) for s in range(1, 26)])  # 100 team states
     for deterministic in (False, True):
         probs, structure, level = policy.decision_graph(obs, deterministic=deterministic)
         assert structure.shape == (100, 5, 5) and level.shape == (100, 5)
         assert is_acyclic(structure).all() and (dag_depth(structure) <= 2).all()
-        assert (dag_depth(structure) == 2).any()                                # edges there are
-        assert len({tuple(s.flatten().tolist()) for s in structure}) > 10        # the DAG depends on the state
+        assert (dag_depth(structure) == 2).any()  # edges there are
+        assert len({tuple(s.flatten().tolist()) for s in structure}) > 10  # the DAG depends on the state
         out = policy.actor.generator(policy.actor.teams(obs[:, venv.layout.actor_slice]))
         order = priority_order(out.priority)
-        raw = ((out.edge > 0.5) if deterministic else (state_uniforms(
-            policy.actor.teams(obs[:, venv.layout.actor_slice])[..., :4].flatten(-2), 5) < out.edge)).double() * order
-        assert (dag_depth(raw) > 2).any()                                       # the cap really cuts
+        raw = (
+            (out.edge > 0.5)
+            if deterministic
+            else (
+                state_uniforms(policy.actor.teams(obs[:, venv.layout.actor_slice])[..., :4].flatten(-2), 5) < out.edge
+            )
+        ).double() * order
+        assert (dag_depth(raw) > 2).any()  # the cap really cuts
         assert th.equal(structure.bool() & ~raw.bool(), th.zeros_like(structure, dtype=th.bool))
     # the rollout and the training pass see the same sampled DAG
     again = policy.decision_graph(obs.clone())[1]
@@ -254,24 +262,29 @@ def test_actions_depend_on_the_parents_actions_and_on_no_other() -> None:
             moved = actions.reshape(-1, 4, 2).clone()
             moved[:, i] += th.tensor([0.3, -0.2], dtype=th.float64)
             means = policy.actor.conditional_means(local, moved.reshape(-1, 2))[0].reshape(-1, 4, 2)
-            change = (means - base).abs().amax(-1)                               # (T, N)
+            change = (means - base).abs().amax(-1)  # (T, N)
             for t, j in itertools.product(range(len(base)), range(4)):
                 if structure[t, i, j]:
-                    assert change[t, j] > 1e-4, (t, i, j)                         # a parent: the action moves
+                    assert change[t, j] > 1e-4, (t, i, j)  # a parent: the action moves
                     parent_pairs += 1
                 else:
-                    assert change[t, j] == 0, (t, i, j)                           # bit for bit
+                    assert change[t, j] == 0, (t, i, j)  # bit for bit
                     non_parent_pairs += 1
         assert parent_pairs > 10 and non_parent_pairs > 10
         # a parent's action enters as executed: beyond the box it is the box's edge
         far, edge = actions.reshape(-1, 4, 2).clone(), actions.reshape(-1, 4, 2).clone()
         far[:, 0, 0], edge[:, 0, 0] = 7.0, 1.0
-        th.testing.assert_close(policy.actor.conditional_means(local, far.reshape(-1, 2))[0],
-                                policy.actor.conditional_means(local, edge.reshape(-1, 2))[0], rtol=0, atol=0)
+        th.testing.assert_close(
+            policy.actor.conditional_means(local, far.reshape(-1, 2))[0],
+            policy.actor.conditional_means(local, edge.reshape(-1, 2))[0],
+            rtol=0,
+            atol=0,
+        )
 
 
-def _one_agent_at_a_time(policy: GCSPolicy, obs: th.Tensor, actions: th.Tensor, structure: th.Tensor,
-                         level: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+def _one_agent_at_a_time(
+    policy: GCSPolicy, obs: th.Tensor, actions: th.Tensor, structure: th.Tensor, level: th.Tensor
+) -> tuple[th.Tensor, th.Tensor]:
     """Each agent's mean and Gaussian log-density, computed alone from its local row and the
     actions of its parents, agents taken in the order of their levels."""
     actor, n = policy.actor, policy.team_size
@@ -286,7 +299,7 @@ def _one_agent_at_a_time(policy: GCSPolicy, obs: th.Tensor, actions: th.Tensor, 
             for m in range(n - 1):
                 other = m if m < j else m + 1
                 s = float(structure[t, other, j])
-                assert s == 0 or level[t, other] < level[t, j]                  # parents act first
+                assert s == 0 or level[t, other] < level[t, j]  # parents act first
                 slots += [s, *(s * th.clamp(acts[t, other], low, high)).tolist()]
             x = th.cat([actor.body(local[t, j][None])[0], th.tensor(slots, dtype=local.dtype)])
             means[t, j] = actor.head(x)
@@ -300,19 +313,19 @@ def test_joint_log_prob_is_the_product_of_the_conditionals() -> None:
     policy = _model(venv).policy
     _dense_generator(policy)
     _strong_head(policy)
-    obs = th.cat([_rows(venv, steps=s, seed=s) for s in range(1, 4)])          # 9 teams
+    obs = th.cat([_rows(venv, steps=s, seed=s) for s in range(1, 4)])  # 9 teams
     th.manual_seed(0)
     with th.no_grad():
-        actions, log_prob = policy.actions_and_log_prob(obs)                    # the rollout: level by level
+        actions, log_prob = policy.actions_and_log_prob(obs)  # the rollout: level by level
         _, structure, level = policy.decision_graph(obs)
         assert (dag_depth(structure) >= 2).double().mean() > 0.5 and (dag_depth(structure) == 3).any()
         _, train_log_prob, entropy, *_ = policy.evaluate_actions_normalized(obs, actions, 4)  # one pass
         means, alone = _one_agent_at_a_time(policy, obs, actions, structure, level)
     th.testing.assert_close(train_log_prob, log_prob, rtol=0, atol=1e-5)
     th.testing.assert_close(alone.flatten(), log_prob, rtol=0, atol=1e-4)
-    joint = log_prob.reshape(-1, 4).sum(-1)                                     # log pi(a_1..a_N | s)
+    joint = log_prob.reshape(-1, 4).sum(-1)  # log pi(a_1..a_N | s)
     th.testing.assert_close(alone.sum(-1), joint, rtol=0, atol=1e-4)
-    assert th.allclose(entropy, entropy[0].expand_as(entropy))                  # state-independent std
+    assert th.allclose(entropy, entropy[0].expand_as(entropy))  # state-independent std
     # the actions were drawn around those conditional means (their spread is the policy's std)
     z = (actions - means.reshape(-1, 2)) / th.exp(policy.log_std)
     assert 0.5 < z.std() < 1.6 and z.abs().max() < 5
@@ -361,7 +374,7 @@ def test_dag_loss_formula_and_gradients() -> None:
 @pytest.mark.filterwarnings("ignore:batch_size=10 does not divide")
 def test_trainer_keeps_whole_teams_and_chunks_give_the_same_gradient() -> None:
     venv = _venv("rendezvous", n_agents=4, copies=2)
-    model = _model(venv, batch_size=10)                                         # rounded down to 2 teams
+    model = _model(venv, batch_size=10)  # rounded down to 2 teams
     assert model._team_size() == 4 and model.policy.critic_team_size is None
     model.set_logger(Logger(folder=None, output_formats=[]))
     _start(model, venv)
@@ -405,16 +418,22 @@ def test_rows_must_be_whole_teams_in_agent_order() -> None:
     # a PettingZoo dict of one team works, and gives the VecEnv's deterministic actions
     local = {f"agent_{a}": obs[a, venv.layout.actor_slice].numpy() for a in range(4)}
     actions = policy.predict_local(local)
-    np.testing.assert_allclose(np.stack(list(actions.values())), policy.predict(obs[:4].numpy(), deterministic=True)[0],
-                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(
+        np.stack(list(actions.values())), policy.predict(obs[:4].numpy(), deterministic=True)[0], rtol=0, atol=1e-6
+    )
 
 
 def test_registry_and_bad_arguments() -> None:
     assert ALGOS["gcs"].policy_class is GCSPolicy and not ALGOS["gcs"].is_graph
     assert HEPNPPO.policy_aliases["GCSPolicy"] is GCSPolicy
     venv = _venv("rendezvous", copies=1)
-    for bad in (dict(max_depth=0), dict(dag_coef=-1.0), dict(depth_coef=math.nan), dict(hidden_dim=0),
-                dict(message_dim=2.5)):
+    for bad in (
+        dict(max_depth=0),
+        dict(dag_coef=-1.0),
+        dict(depth_coef=math.nan),
+        dict(hidden_dim=0),
+        dict(message_dim=2.5),
+    ):
         with pytest.raises(ValueError):
             _model(venv, policy_kwargs=bad)
 
@@ -423,13 +442,23 @@ def test_registry_and_bad_arguments() -> None:
 def test_train_save_load_eval_and_safe_eval(tmp_path) -> None:
     from sb3_hepn.run.cli import main
 
-    section = {"n_timesteps": 384, "n_envs": 2, "env_kwargs": {"n_agents": 3, "max_cycles": 32}, "n_steps": 32,
-               "n_epochs": 2, "policy_kwargs": {"net_arch": [32, 32], "hidden_dim": 16, "max_depth": 2}}
+    section = {
+        "n_timesteps": 384,
+        "n_envs": 2,
+        "env_kwargs": {"n_agents": 3, "max_cycles": 32},
+        "n_steps": 32,
+        "n_epochs": 2,
+        "policy_kwargs": {"net_arch": [32, 32], "hidden_dim": 16, "max_depth": 2},
+    }
     config = tmp_path / "rendezvous.yml"
     config.write_text(yaml.safe_dump({"rendezvous_v0": {"gcs": section}}))
     runs = str(tmp_path / "runs")
-    assert main(["train", "--task", "rendezvous", "--algo", "gcs", "--config", str(config), "--runs", runs,
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            ["train", "--task", "rendezvous", "--algo", "gcs", "--config", str(config), "--runs", runs, "--no-progress"]
+        )
+        == 0
+    )
     zip_path = tmp_path / "runs" / "rendezvous" / "gcs_seed0" / "model.zip"
     model = HEPNPPO.load(zip_path, device="cpu")
     assert type(model.policy) is GCSPolicy and model.policy.max_depth == 2 and model.policy.hidden_dim == 16
@@ -449,8 +478,8 @@ def test_train_save_load_eval_and_safe_eval(tmp_path) -> None:
     summary = json.loads((zip_path.parent / "eval.json").read_text())
     assert main(["eval", "--model", str(zip_path), "--episodes", "2", "--safe", "--out", str(tmp_path / "s.json")]) == 0
     safe = json.loads((tmp_path / "s.json").read_text())
-    assert safe["team_return_mean"] == summary["team_return_mean"] < 0       # same weights, same episodes
-    loaded.learn(32 * venv.num_envs, reset_num_timesteps=False)              # training goes on
+    assert safe["team_return_mean"] == summary["team_return_mean"] < 0  # same weights, same episodes
+    loaded.learn(32 * venv.num_envs, reset_num_timesteps=False)  # training goes on
 
 
 def test_onnx_exports_match_torch(tmp_path) -> None:
@@ -467,7 +496,7 @@ def test_onnx_exports_match_torch(tmp_path) -> None:
     policy = model.policy
     team = export_gcs_onnx(model, tmp_path / "team.onnx")
     assert check_onnx(team, policy, task="rendezvous", env_kwargs=env_kwargs) < 1e-5
-    rows = env_observations("rendezvous", env_kwargs, n=4 * 7, seed=3)          # 7 teams
+    rows = env_observations("rendezvous", env_kwargs, n=4 * 7, seed=3)  # 7 teams
     local = th.as_tensor(rows)
     with th.no_grad():
         out, structure, level = policy.actor.graph(policy.actor.teams(local), sample=False)
@@ -494,7 +523,7 @@ def test_onnx_exports_match_torch(tmp_path) -> None:
             if got_structure[t, other, j]:
                 parents[4 * t + j, m] = [1.0, *np.clip(commands[4 * t + other], -1, 1)]
         (step,) = session.run(["action"], {"observation": rows, "parents": parents})
-        acting = (got_level.reshape(-1) == d)
+        acting = got_level.reshape(-1) == d
         commands[acting] = step[acting]
     np.testing.assert_allclose(commands, policy.actor(local).detach().numpy(), rtol=0, atol=1e-5)
     # the motion-capture host: the Controller runs the team graph
@@ -524,8 +553,10 @@ def test_the_cli_exports_gcs_as_the_team_decision(tmp_path, capsys) -> None:
 
     config = _config(tmp_path, algo="gcs", policy="GCSPolicy", policy_kwargs={"net_arch": [16]})
     runs = str(tmp_path / "runs")
-    assert main(["train", "--task", "rendezvous", "--algo", "gcs", "--config", str(config), "-f", runs,
-                 "--no-progress"]) == 0
+    assert (
+        main(["train", "--task", "rendezvous", "--algo", "gcs", "--config", str(config), "-f", runs, "--no-progress"])
+        == 0
+    )
     model = tmp_path / "runs" / "rendezvous" / "gcs_seed0" / "model.zip"
     assert main(["export", "--model", str(model), "--onnx", str(tmp_path / "gcs.onnx")]) == 0
     assert "onnxruntime matches torch on real rows" in capsys.readouterr().out

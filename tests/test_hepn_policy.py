@@ -102,11 +102,16 @@ def test_agent_outside_visual_range_does_not_move_the_ego_action():
     venv = make_vec_env("rendezvous", 1, dict(n_agents=4, visual_range=1.0))
     policy = _model(venv).policy
     scramble_coord_weights(policy)
-    start = dict(agent_positions=np.array([[0.0, 0.0], [0.6, 0.1], [4.0, 4.0], [-0.3, 0.5]]),
-                 agent_velocities=np.array([[0.2, 0.1], [0.0, 0.3], [0.5, -0.5], [0.1, 0.0]]))
+    start = dict(
+        agent_positions=np.array([[0.0, 0.0], [0.6, 0.1], [4.0, 4.0], [-0.3, 0.5]]),
+        agent_velocities=np.array([[0.2, 0.1], [0.0, 0.3], [0.5, -0.5], [0.1, 0.0]]),
+    )
     # agent 2 moves to (-0.6, 1.3): still out of agent 0's range, inside agent 3's
-    moved = dict(start, agent_positions=start["agent_positions"] + [[0, 0], [0, 0], [-4.6, -2.7], [0, 0]],
-                 agent_velocities=start["agent_velocities"] + [[0, 0], [0, 0], [-0.9, 0.4], [0, 0]])
+    moved = dict(
+        start,
+        agent_positions=start["agent_positions"] + [[0, 0], [0, 0], [-4.6, -2.7], [0, 0]],
+        agent_velocities=start["agent_velocities"] + [[0, 0], [0, 0], [-0.9, 0.4], [0, 0]],
+    )
     actions = []
     for options in (start, moved):
         obs, _ = env.reset(seed=0, options=options)
@@ -125,8 +130,10 @@ def test_only_the_k_nearest_agents_move_the_ego_action():
     venv = make_vec_env("rendezvous", 1, kwargs)
     policy = _model(venv).policy
     scramble_coord_weights(policy)
-    start = dict(agent_positions=np.array([[0.0, 0.0], [0.3, 0.1], [0.8, -0.3], [-0.2, 0.4]]),
-                 agent_velocities=np.array([[0.2, 0.1], [0.0, 0.3], [0.5, -0.5], [0.1, 0.0]]))
+    start = dict(
+        agent_positions=np.array([[0.0, 0.0], [0.3, 0.1], [0.8, -0.3], [-0.2, 0.4]]),
+        agent_velocities=np.array([[0.2, 0.1], [0.0, 0.3], [0.5, -0.5], [0.1, 0.0]]),
+    )
     actions = []
     for shift in ([0.0, 0.0], [-0.1, 0.5], [-0.7, 0.25]):  # agent 2: third nearest, still third, then second
         options = dict(start, agent_positions=start["agent_positions"] + np.array([[0, 0], [0, 0], shift, [0, 0]]))
@@ -145,8 +152,9 @@ def test_save_load_round_trip_is_exact(tmp_path):
     model.save(tmp_path / "model.zip")
     loaded = HEPNPPO.load(tmp_path / "model.zip", env=venv)
     assert isinstance(loaded.policy, HEPNPolicy) and loaded.policy.hidden_dim == SMALL["hidden_dim"]
-    np.testing.assert_array_equal(model.predict(obs.numpy(), deterministic=True)[0],
-                                  loaded.predict(obs.numpy(), deterministic=True)[0])
+    np.testing.assert_array_equal(
+        model.predict(obs.numpy(), deterministic=True)[0], loaded.predict(obs.numpy(), deterministic=True)[0]
+    )
     with torch.no_grad():
         torch.testing.assert_close(loaded.policy.predict_values(obs), model.policy.predict_values(obs), rtol=0, atol=0)
     for name, buffer in model.policy.value_norm.state_dict().items():
@@ -188,7 +196,8 @@ def test_a_radially_bounded_mean_keeps_direction_and_equivariance():
 
     g = torch.Generator().manual_seed(4)
     v = torch.randn(200, 2, generator=g, dtype=torch.float64) * 10 ** torch.empty(200, 1, dtype=torch.float64).uniform_(
-        -4, 2, generator=g)
+        -4, 2, generator=g
+    )
     out = radial_squash(v, 0.8)
     assert torch.all(out.norm(dim=-1) <= 0.8 + 1e-12) and torch.all(torch.cosine_similarity(out, v, dim=-1) > 1 - 1e-12)
     small = v.norm(dim=-1) < 1e-3

@@ -123,8 +123,11 @@ def test_the_rule_catches_upward_and_sideways_imports(tmp_path: Path) -> None:
     late = tmp_path / "late.py"
     late.write_text("def f():\n    from sb3_hepn.ppo import HEPNPPO\n    import sb3_hepn.run.cli as cli\n")
     assert {"sb3_hepn.ppo", "sb3_hepn.ppo.HEPNPPO", "sb3_hepn.run.cli"} <= imports_of(late)  # lazy ones count
-    assert violations("sb3_hepn.policies.base", imports_of(late)) == ["sb3_hepn.ppo", "sb3_hepn.ppo.HEPNPPO",
-                                                                      "sb3_hepn.run.cli"]
+    assert violations("sb3_hepn.policies.base", imports_of(late)) == [
+        "sb3_hepn.ppo",
+        "sb3_hepn.ppo.HEPNPPO",
+        "sb3_hepn.run.cli",
+    ]
     assert violations("sb3_hepn.nn.egn", {"sb3_hepn.common.symmetry"}) == ["sb3_hepn.common.symmetry"]
     assert violations("envs.engine", {"sb3_hepn.nn.graph"}) == ["sb3_hepn.nn.graph"]
     assert violations("sb3_hepn.common.vec_env", {"sb3_hepn", "envs.layout", "numpy"}) == ["sb3_hepn"]

@@ -74,8 +74,9 @@ def test_pursuit_without_capture_reports_zero():
     # agent 0 comes within 1.0 of the prey at step 10, then backs off to 1.5
     start = {"agent_positions": [[0.0, 0.0], [0.0, 5.0]], "prey_position": [2.0, 0.0]}
     env = _static_pursuit(max_cycles=15, spawn_radius=5.0)  # a start bound that holds (0, 5)
-    _, metrics, _, steps = _play(env, lambda t, rows: np.array([[1.0 if t < 10 else -1.0, 0.0], [0.0, 0.0]]),
-                                 options=start)
+    _, metrics, _, steps = _play(
+        env, lambda t, rows: np.array([[1.0 if t < 10 else -1.0, 0.0], [0.0, 0.0]]), options=start
+    )
     assert steps == 15
     assert metrics["min_prey_distance"] == pytest.approx(1.0, abs=1e-12)
     assert metrics["final_prey_distance"] == pytest.approx(1.5, abs=1e-12)
@@ -83,8 +84,11 @@ def test_pursuit_without_capture_reports_zero():
 
     # a pursuer exactly at the capture radius has not captured (the test is strict)
     env = make_parallel_env("pursuit", n_agents=2, prey_policy="static", capture_radius=0.25, max_cycles=3)
-    _, metrics, _, steps = _play(env, _constant(np.zeros((2, 2))),
-                                 options={"agent_positions": [[0.25, 0.0], [0.0, 1.0]], "prey_position": [0.0, 0.0]})
+    _, metrics, _, steps = _play(
+        env,
+        _constant(np.zeros((2, 2))),
+        options={"agent_positions": [[0.25, 0.0], [0.0, 1.0]], "prey_position": [0.0, 0.0]},
+    )
     assert (steps, metrics["min_prey_distance"], metrics["captured"]) == (3, 0.25, 0.0)
 
 
@@ -95,10 +99,22 @@ def test_pursuit_metrics_on_random_episodes():
         n, steps, radius = int(rng.integers(1, 5)), int(rng.integers(1, 12)), rng.uniform(0.05, 0.6)
         start, prey = rng.uniform(-1, 1, (n, 2)), rng.uniform(-1, 1, 2)
         actions = rng.uniform(-1, 1, (steps, n, 2))
-        env = make_parallel_env("pursuit", n_agents=n, prey_policy="static", terminate_on_capture=False, dt=DT,
-                                capture_radius=radius, max_cycles=steps, spawn_radius=1.5)
-        trace, metrics, total, length = _play(env, lambda t, rows, actions=actions: actions[t], seed=trial,
-                                              options={"agent_positions": start, "prey_position": prey})
+        env = make_parallel_env(
+            "pursuit",
+            n_agents=n,
+            prey_policy="static",
+            terminate_on_capture=False,
+            dt=DT,
+            capture_radius=radius,
+            max_cycles=steps,
+            spawn_radius=1.5,
+        )
+        trace, metrics, total, length = _play(
+            env,
+            lambda t, rows, actions=actions: actions[t],
+            seed=trial,
+            options={"agent_positions": start, "prey_position": prey},
+        )
         expected = np.linalg.norm(_trajectory(start, actions) - prey, axis=-1).min(axis=-1)
         assert length == steps
         np.testing.assert_allclose(trace["prey_distance"], expected, atol=1e-12)
@@ -117,10 +133,22 @@ def test_resource_collection_known_collisions_balance_and_pool_distance():
     start = np.array([[0.0, 0.0], [0.35, 0.0], [5.0, 0.0]])
     velocity = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]])
     pools = np.array([[0.55, 0.0], [-3.0, 0.0]])
-    env = make_parallel_env("resource_collection", n_agents=3, n_pools=2, n_obstacles=1, pool_radius=0.2,
-                            collision_radius=0.1, dt=DT, max_cycles=5, spawn_radius=5.1)
-    trace, metrics, _, steps = _play(env, _constant(velocity), options={
-        "agent_positions": start, "pool_positions": pools, "obstacle_positions": [[5.0, 0.25]]})
+    env = make_parallel_env(
+        "resource_collection",
+        n_agents=3,
+        n_pools=2,
+        n_obstacles=1,
+        pool_radius=0.2,
+        collision_radius=0.1,
+        dt=DT,
+        max_cycles=5,
+        spawn_radius=5.1,
+    )
+    trace, metrics, _, steps = _play(
+        env,
+        _constant(velocity),
+        options={"agent_positions": start, "pool_positions": pools, "obstacle_positions": [[5.0, 0.25]]},
+    )
     assert steps == 5
     np.testing.assert_array_equal(trace["collisions"], [0, 2, 1, 0, 0])
     assert metrics["collisions"] == 3.0
@@ -139,10 +167,22 @@ def test_resource_collection_metrics_on_random_episodes():
         start = rng.uniform(-0.6, 0.6, (n, 2))
         pools, obstacles = rng.uniform(-0.6, 0.6, (n_pools, 2)), rng.uniform(-0.6, 0.6, (n_obstacles, 2))
         actions = rng.uniform(-1, 1, (steps, n, 2))
-        env = make_parallel_env("resource_collection", n_agents=n, n_pools=n_pools, n_obstacles=n_obstacles,
-                                pool_radius=pool_radius, collision_radius=collision_radius, dt=DT, max_cycles=steps)
-        trace, metrics, _, _ = _play(env, lambda t, rows, actions=actions: actions[t], seed=trial, options={
-            "agent_positions": start, "pool_positions": pools, "obstacle_positions": obstacles})
+        env = make_parallel_env(
+            "resource_collection",
+            n_agents=n,
+            n_pools=n_pools,
+            n_obstacles=n_obstacles,
+            pool_radius=pool_radius,
+            collision_radius=collision_radius,
+            dt=DT,
+            max_cycles=steps,
+        )
+        trace, metrics, _, _ = _play(
+            env,
+            lambda t, rows, actions=actions: actions[t],
+            seed=trial,
+            options={"agent_positions": start, "pool_positions": pools, "obstacle_positions": obstacles},
+        )
 
         x = _trajectory(start, actions)  # (T, N, 2)
         i, j = np.triu_indices(n, k=1)
@@ -180,8 +220,9 @@ def test_rendezvous_final_distance_on_random_episodes():
         n, steps = int(rng.integers(2, 7)), int(rng.integers(1, 8))
         start, actions = rng.uniform(-2, 2, (n, 2)), rng.uniform(-1, 1, (steps, n, 2))
         env = make_parallel_env("rendezvous", n_agents=n, dt=DT, max_cycles=steps, spawn_radius=3.0)
-        _, metrics, _, _ = _play(env, lambda t, rows, actions=actions: actions[t], seed=trial,
-                                 options={"agent_positions": start})
+        _, metrics, _, _ = _play(
+            env, lambda t, rows, actions=actions: actions[t], seed=trial, options={"agent_positions": start}
+        )
         final = _trajectory(start, actions)[-1]
         i, j = np.triu_indices(n, k=1)
         expected = np.linalg.norm(final[i] - final[j], axis=-1).mean()
@@ -227,9 +268,17 @@ def test_evaluate_chasing_a_static_prey_matches_hand_computed_captures():
         finals.append(distances[-1])
         lengths.append(t_capture)
         returns.append(-distances.sum())
-    assert set(summary) == {"task", "episodes", "deterministic", "team_return_mean", "team_return_std",
-                            "episode_length_mean", "capture_rate", "final_prey_distance_mean",
-                            "min_prey_distance_mean"}
+    assert set(summary) == {
+        "task",
+        "episodes",
+        "deterministic",
+        "team_return_mean",
+        "team_return_std",
+        "episode_length_mean",
+        "capture_rate",
+        "final_prey_distance_mean",
+        "min_prey_distance_mean",
+    }
     assert (summary["task"], summary["episodes"], summary["deterministic"]) == ("pursuit", 4, True)
     assert summary["capture_rate"] == 1.0
     assert summary["episode_length_mean"] == np.mean(lengths)
@@ -241,10 +290,16 @@ def test_evaluate_chasing_a_static_prey_matches_hand_computed_captures():
 
 SUMMARY_NAMES = {
     "rendezvous": {"final_mean_pairwise_distance": "final_mean_pairwise_distance_mean"},
-    "pursuit": {"final_prey_distance": "final_prey_distance_mean", "min_prey_distance": "min_prey_distance_mean",
-                "captured": "capture_rate"},
-    "resource_collection": {"final_balance": "final_balance_mean", "collisions": "collisions_mean",
-                            "final_mean_pool_distance": "final_mean_pool_distance_mean"},
+    "pursuit": {
+        "final_prey_distance": "final_prey_distance_mean",
+        "min_prey_distance": "min_prey_distance_mean",
+        "captured": "capture_rate",
+    },
+    "resource_collection": {
+        "final_balance": "final_balance_mean",
+        "collisions": "collisions_mean",
+        "final_mean_pool_distance": "final_mean_pool_distance_mean",
+    },
 }
 EVAL_KWARGS = {
     "rendezvous": dict(n_agents=4, max_cycles=12),
@@ -266,9 +321,18 @@ def test_evaluate_summarises_the_task_hooks(task):
     episodes = [_play(env, lambda t, rows: act(rows).astype(np.float32), seed=7 + k) for k in range(5)]
     metrics = [m for _, m, _, _ in episodes]
     returns = [r for _, _, r, _ in episodes]
-    assert set(summary) == {"task", "episodes", "deterministic", "team_return_mean", "team_return_std",
-                            "episode_length_mean", *SUMMARY_NAMES[task].values(), "reference_return_mean",
-                            "random_return_mean", "normalised_score"}
+    assert set(summary) == {
+        "task",
+        "episodes",
+        "deterministic",
+        "team_return_mean",
+        "team_return_std",
+        "episode_length_mean",
+        *SUMMARY_NAMES[task].values(),
+        "reference_return_mean",
+        "random_return_mean",
+        "normalised_score",
+    }
     reference, random = yardstick(task, EVAL_KWARGS[task], [7 + k for k in range(5)])
     assert (summary["reference_return_mean"], summary["random_return_mean"]) == (reference, random)
     assert summary["normalised_score"] == pytest.approx((np.mean(returns) - random) / (reference - random))

@@ -194,8 +194,9 @@ def test_partition_loss_invariant_under_orthogonal_and_permutation() -> None:
     Q = random_orthogonal(2, True)
     perm = torch.randperm(M)
     L_rot = partition_loss(P, rotate(X[:, :, 0], Q) + 1.5, A, mask, sigma=2.0, reduction="none")
-    L_perm = partition_loss(P[:, perm], X[:, perm, 0], A[:, perm][:, :, perm], mask[:, perm],
-                            sigma=2.0, reduction="none")
+    L_perm = partition_loss(
+        P[:, perm], X[:, perm, 0], A[:, perm][:, :, perm], mask[:, perm], sigma=2.0, reduction="none"
+    )
     torch.testing.assert_close(L_rot, L)
     torch.testing.assert_close(L_perm, L)
     torch.testing.assert_close(partition_loss(P, X[:, :, 0], A, mask, sigma=2.0), L.mean())
@@ -241,8 +242,11 @@ def test_hepn_actor_equivariant_and_critic_invariant(reflection: bool) -> None:
     torch.testing.assert_close(o2.action, rotate(o.action, Q), rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(o2.node_action, rotate(o.node_action, Q), rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(c2.value, c.value, rtol=1e-9, atol=1e-9)
-    for a, b in [(o2.partition_loss_per_graph, o.partition_loss_per_graph),
-                 (c2.partition_loss_per_graph, c.partition_loss_per_graph), (o2.P, o.P)]:
+    for a, b in [
+        (o2.partition_loss_per_graph, o.partition_loss_per_graph),
+        (c2.partition_loss_per_graph, c.partition_loss_per_graph),
+        (o2.P, o.P),
+    ]:
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
     # permutation of the non-ego slots
     g = permute_nodes(perm, X, H, A, mask)
@@ -280,8 +284,7 @@ def test_hepn_sum_pooling_is_orthogonal_equivariant() -> None:
     X, H, A, mask = random_graph()
     Q = random_orthogonal(2, True)
     actor = make_hepn("action", pooling="sum")
-    torch.testing.assert_close(actor(rotate(X, Q), H, A, mask).action,
-                               rotate(actor(X, H, A, mask).action, Q))
+    torch.testing.assert_close(actor(rotate(X, Q), H, A, mask).action, rotate(actor(X, H, A, mask).action, Q))
 
 
 def test_hepn_q_head_invariant() -> None:

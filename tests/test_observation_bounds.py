@@ -16,33 +16,47 @@ POSITION_KEYS = {"agent_positions", "prey_position", "pool_positions", "obstacle
 def _random_kwargs(task: str, rng: np.random.Generator) -> dict:
     """Random constructor arguments inside their documented ranges (moderate sizes)."""
     kwargs = dict(
-        n_agents=int(rng.integers(1, 7)), max_cycles=int(rng.integers(20, 150)), dt=float(rng.uniform(0.01, 0.5)),
+        n_agents=int(rng.integers(1, 7)),
+        max_cycles=int(rng.integers(20, 150)),
+        dt=float(rng.uniform(0.01, 0.5)),
         v_max=float(rng.uniform(0.1, 3.0)) if rng.random() < 0.5 else tuple(rng.uniform(0.1, 3.0, 2)),
         visual_range=np.inf if rng.random() < 0.2 else float(rng.uniform(0.2, 3.0)),
-        spawn=str(rng.choice(["disc", "half_plane"])), spawn_radius=float(rng.uniform(0.2, 3.0)),
+        spawn=str(rng.choice(["disc", "half_plane"])),
+        spawn_radius=float(rng.uniform(0.2, 3.0)),
         spawn_angle=float(rng.uniform(-10, 10)),
     )
     if task == "rendezvous":
         kwargs.update(action_penalty=float(rng.uniform(0, 2)))
     elif task == "pursuit":
-        kwargs.update(prey_speed=None if rng.random() < 0.3 else float(rng.uniform(0, 3)),
-                      prey_policy=str(rng.choice(["flee", "random", "static"])),
-                      prey_sense_range=np.inf if rng.random() < 0.3 else float(rng.uniform(0.1, 3)),
-                      capture_radius=float(rng.uniform(0.01, 0.3)), terminate_on_capture=bool(rng.random() < 0.5),
-                      prey_visual_range=np.inf if rng.random() < 0.5 else float(rng.uniform(0.2, 3)))
+        kwargs.update(
+            prey_speed=None if rng.random() < 0.3 else float(rng.uniform(0, 3)),
+            prey_policy=str(rng.choice(["flee", "random", "static"])),
+            prey_sense_range=np.inf if rng.random() < 0.3 else float(rng.uniform(0.1, 3)),
+            capture_radius=float(rng.uniform(0.01, 0.3)),
+            terminate_on_capture=bool(rng.random() < 0.5),
+            prey_visual_range=np.inf if rng.random() < 0.5 else float(rng.uniform(0.2, 3)),
+        )
     else:
-        kwargs.update(n_pools=int(rng.integers(1, 5)), n_obstacles=int(rng.integers(0, 4)),
-                      pool_radius=float(rng.uniform(0.05, 0.5)), collision_radius=float(rng.uniform(0.05, 0.5)),
-                      collision_penalty=float(rng.uniform(0, 5)), balance_penalty=float(rng.uniform(0, 5)),
-                      pool_visual_range=np.inf if rng.random() < 0.5 else float(rng.uniform(0.2, 3)))
+        kwargs.update(
+            n_pools=int(rng.integers(1, 5)),
+            n_obstacles=int(rng.integers(0, 4)),
+            pool_radius=float(rng.uniform(0.05, 0.5)),
+            collision_radius=float(rng.uniform(0.05, 0.5)),
+            collision_penalty=float(rng.uniform(0, 5)),
+            balance_penalty=float(rng.uniform(0, 5)),
+            pool_visual_range=np.inf if rng.random() < 0.5 else float(rng.uniform(0.2, 3)),
+        )
     return kwargs
 
 
 def _near_start_bound(env, rng: np.random.Generator) -> dict:
     """Every position key just inside the start bound R, with velocities far outside their bounds."""
-    shapes = {"agent_positions": (env.n_agents, 2), "prey_position": (2,),
-              "pool_positions": (getattr(env, "n_pools", 0), 2),
-              "obstacle_positions": (getattr(env, "n_obstacles", 0), 2)}
+    shapes = {
+        "agent_positions": (env.n_agents, 2),
+        "prey_position": (2,),
+        "pool_positions": (getattr(env, "n_pools", 0), 2),
+        "obstacle_positions": (getattr(env, "n_obstacles", 0), 2),
+    }
     options = {}
     for key in env.accepted_options:
         if key in POSITION_KEYS:
@@ -118,8 +132,9 @@ def test_the_position_bounds_are_reached_running_out_from_the_start_bound():
 
 @pytest.mark.parametrize("task", TASKS)
 def test_bounds_follow_the_constructor_arguments(task):
-    env = make_parallel_env(task, n_agents=3, visual_range=0.7, v_max=(1.0, 0.25), spawn_radius=2.0, max_cycles=10,
-                            dt=0.5)
+    env = make_parallel_env(
+        task, n_agents=3, visual_range=0.7, v_max=(1.0, 0.25), spawn_radius=2.0, max_cycles=10, dt=0.5
+    )
     layout, f = env.observation_layout, env.observation_layout.offsets()
     low, high = (layout.split(b) for b in env.observation_bounds())
     global_low, global_high = (layout.split(b) for b in env.observation_bounds(global_view=True))

@@ -17,8 +17,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(args: list[str], cwd: Path, env: dict[str, str] | None = None, timeout: int = 300):
-    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})})
+    return subprocess.run(
+        args,
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "OMP_NUM_THREADS": "1", **(env or {})},
+    )
 
 
 @pytest.mark.slow
@@ -26,21 +32,36 @@ def test_installed_wheel_trains_from_another_directory(tmp_path) -> None:
     wheel_dir, site, work = tmp_path / "wheel", tmp_path / "site", tmp_path / "elsewhere"
     work.mkdir()
     source = tmp_path / "source"  # a copy: an in-tree build would write build/ into the repository
-    shutil.copytree(ROOT, source, symlinks=True,
-                    ignore=shutil.ignore_patterns(".venv", ".git", "runs", "results", "build", "*.egg-info", "tests"))
+    shutil.copytree(
+        ROOT,
+        source,
+        symlinks=True,
+        ignore=shutil.ignore_patterns(".venv", ".git", "runs", "results", "build", "*.egg-info", "tests"),
+    )
     pip = [sys.executable, "-m", "pip", "-q"]
     build = _run([*pip, "wheel", "--no-deps", "--no-build-isolation", str(source), "-w", str(wheel_dir)], tmp_path)
     assert build.returncode == 0, build.stderr
-    install = _run([*pip, "install", "--no-deps", "--target", str(site), *map(str, wheel_dir.glob("*.whl"))],
-                   tmp_path)
+    install = _run([*pip, "install", "--no-deps", "--target", str(site), *map(str, wheel_dir.glob("*.whl"))], tmp_path)
     assert install.returncode == 0, install.stderr
     env = {"PYTHONPATH": str(site)}
     where = _run([sys.executable, "-c", "import sb3_hepn, envs; print(sb3_hepn.__file__, envs.__file__)"], work, env)
     assert where.stdout.split() and all(p.startswith(str(site)) for p in where.stdout.split()), where
-    tiny = ["--hyperparams", "n_steps:2", "n_envs:1", "n_epochs:1", "policy_kwargs:{hidden_dim: 8, message_dim: 4}",
-            "--env-kwargs", "n_agents:2", "max_cycles:4", "--no-progress"]
-    train = _run([sys.executable, "-m", "sb3_hepn", "train", "--task", "pursuit", "-n", "16", "-f", str(work / "runs"),
-                  *tiny], work, env)
+    tiny = [
+        "--hyperparams",
+        "n_steps:2",
+        "n_envs:1",
+        "n_epochs:1",
+        "policy_kwargs:{hidden_dim: 8, message_dim: 4}",
+        "--env-kwargs",
+        "n_agents:2",
+        "max_cycles:4",
+        "--no-progress",
+    ]
+    train = _run(
+        [sys.executable, "-m", "sb3_hepn", "train", "--task", "pursuit", "-n", "16", "-f", str(work / "runs"), *tiny],
+        work,
+        env,
+    )
     assert train.returncode == 0, train.stderr
     assert (work / "runs" / "pursuit" / "hepn_seed0" / "model.zip").is_file()
 

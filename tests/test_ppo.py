@@ -268,8 +268,12 @@ def test_loss_is_the_sum_of_its_terms_with_the_weights_of_loss_weights() -> None
     assert (weights.ent_coef, weights.vf_coef, weights.imitation_coef) == (0.3, 0.7, 0.0)
     batch = next(model.rollout_buffer.get(None))
     losses = model.chunk_losses(batch, slice(0, 40), batch.advantages, weights, 0.2, 0.2, None)
-    expected = (losses["policy_gradient_loss"] + 0.3 * losses["entropy_loss"] + 0.7 * losses["value_loss"]
-                + OtherAuxPolicy.aux_weight * losses["consistency_loss"])
+    expected = (
+        losses["policy_gradient_loss"]
+        + 0.3 * losses["entropy_loss"]
+        + 0.7 * losses["value_loss"]
+        + OtherAuxPolicy.aux_weight * losses["consistency_loss"]
+    )
     th.testing.assert_close(losses["loss"], expected)
     # one home, frozen: neither a weight nor the auxiliary table can be changed in place
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -45,8 +45,7 @@ def test_balanced_assignment_is_the_best_balanced_one(rng) -> None:
         pool = balanced_assignment(cost)
         loads = np.bincount(pool, minlength=p)
         assert loads.max() - loads.min() <= 1
-        balanced = [a for a in itertools.product(range(p), repeat=n)
-                    if np.ptp(np.bincount(a, minlength=p)) <= 1]
+        balanced = [a for a in itertools.product(range(p), repeat=n) if np.ptp(np.bincount(a, minlength=p)) <= 1]
         assert cost[np.arange(n), pool].sum() == pytest.approx(min(cost[np.arange(n), list(a)].sum() for a in balanced))
 
 
@@ -129,8 +128,14 @@ def _resource_state(rng, n: int, **kwargs):
     """A Resource Collection env (visual range 1.0 unless given) with its agents at random positions."""
     env = make_parallel_env("resource_collection", n_agents=n, **{"visual_range": 1.0, **kwargs})
     env.reset(seed=int(rng.integers(10_000)))
-    env.reset(seed=0, options={"agent_positions": rng.uniform(-1.5, 1.5, (n, 2)), "pool_positions": env.pool_positions,
-                               "obstacle_positions": env.obstacle_positions})
+    env.reset(
+        seed=0,
+        options={
+            "agent_positions": rng.uniform(-1.5, 1.5, (n, 2)),
+            "pool_positions": env.pool_positions,
+            "obstacle_positions": env.obstacle_positions,
+        },
+    )
     return env
 
 
@@ -155,14 +160,26 @@ def test_reactive_assign_and_go_acts_on_what_each_agent_sees(rng) -> None:
             positions[j] = _unseen(rng, positions[me], env.visual_range)
         for o in np.flatnonzero(np.linalg.norm(obstacles - positions[me], axis=1) > env.visual_range):
             obstacles[o] = _unseen(rng, positions[me], env.visual_range)
-        env.reset(seed=0, options={"agent_positions": positions, "pool_positions": env.pool_positions,
-                                   "obstacle_positions": obstacles})
+        env.reset(
+            seed=0,
+            options={
+                "agent_positions": positions,
+                "pool_positions": env.pool_positions,
+                "obstacle_positions": obstacles,
+            },
+        )
         np.testing.assert_array_equal(ReactiveAssignAndGo().act(env)[me], before)
         seen = np.flatnonzero(~away & (np.arange(n) != me))
         if len(seen):  # one it sees moves to a pool: its plan (so its command) may change
             positions[seen[0]] = env.pool_positions[0]
-            env.reset(seed=0, options={"agent_positions": positions, "pool_positions": env.pool_positions,
-                                       "obstacle_positions": obstacles})
+            env.reset(
+                seed=0,
+                options={
+                    "agent_positions": positions,
+                    "pool_positions": env.pool_positions,
+                    "obstacle_positions": obstacles,
+                },
+            )
             changed += not np.array_equal(ReactiveAssignAndGo().act(env)[me], before)
     assert changed > 10
 
@@ -174,8 +191,13 @@ def test_reactive_assign_and_go_plans_the_same_from_observations(rng) -> None:
     differ = 0
     for _ in range(60):
         n = int(rng.integers(2, 9))
-        env = _resource_state(rng, n, n_pools=int(rng.integers(1, 4)), n_obstacles=int(rng.integers(0, 4)),
-                              visual_range=float(rng.uniform(0.3, 3.0)))
+        env = _resource_state(
+            rng,
+            n,
+            n_pools=int(rng.integers(1, 4)),
+            n_obstacles=int(rng.integers(0, 4)),
+            visual_range=float(rng.uniform(0.3, 3.0)),
+        )
         rows = env.observation_rows.copy()
         from_rows = ReactiveAssignAndGo().act_on_observations(env, rows, env.observation_layout, n)
         from_state = ReactiveAssignAndGo().act(env)
@@ -184,8 +206,7 @@ def test_reactive_assign_and_go_plans_the_same_from_observations(rng) -> None:
     assert differ <= 1
     env = _resource_state(rng, 4, pool_visual_range=0.5)  # a pool out of sight: no plan
     with pytest.raises(ValueError, match="every pool"):
-        ReactiveAssignAndGo().act_on_observations(env, env.observation_rows,
-                                                  env.observation_layout, 4)
+        ReactiveAssignAndGo().act_on_observations(env, env.observation_rows, env.observation_layout, 4)
 
 
 def test_a_gain_approaches_the_place_smoothly_and_none_reaches_it_in_one_step(rng) -> None:
@@ -196,8 +217,13 @@ def test_a_gain_approaches_the_place_smoothly_and_none_reaches_it_in_one_step(rn
         gain = float(rng.uniform(1.0, 8.0))
         for policy in (ReactiveAssignAndGo(gain=gain), ReactiveAssignAndGo()):
             env = make_parallel_env("resource_collection", n_agents=1, n_pools=1, n_obstacles=0)
-            env.reset(seed=0, options={"agent_positions": rng.uniform(-1.5, 1.5, (1, 2)),
-                                       "pool_positions": rng.uniform(-0.5, 0.5, (1, 2))})
+            env.reset(
+                seed=0,
+                options={
+                    "agent_positions": rng.uniform(-1.5, 1.5, (1, 2)),
+                    "pool_positions": rng.uniform(-0.5, 0.5, (1, 2)),
+                },
+            )
             offsets = []
             for _ in range(40):
                 offsets.append(env.pool_positions[0] - env.agent_positions[0])
@@ -221,8 +247,14 @@ def test_reactive_assign_and_go_fills_each_pool_to_its_places(rng) -> None:
         n, pools = int(rng.integers(2, 8)), int(rng.integers(1, 4))
         env = _resource_state(rng, n, n_pools=pools, visual_range=10.0)
         positions, expert = env.agent_positions, ReactiveAssignAndGo()
-        spots = np.stack([expert.place(env, positions[i], np.delete(positions, i, 0), env.pool_positions,
-                                       env.obstacle_positions, n) for i in range(n)])
+        spots = np.stack(
+            [
+                expert.place(
+                    env, positions[i], np.delete(positions, i, 0), env.pool_positions, env.obstacle_positions, n
+                )
+                for i in range(n)
+            ]
+        )
         assert len(np.unique(spots.round(12), axis=0)) == n
         pool = np.linalg.norm(spots[:, None] - env.pool_positions[None], axis=-1).argmin(1)
         assert np.bincount(pool, minlength=pools).max() <= -(-n // pools)
@@ -242,10 +274,13 @@ def test_reactive_assign_and_go_agrees_without_seeing_everyone_at_the_start() ->
     for n in (4, 8):
         env = make_parallel_env("resource_collection", n_agents=n)
         reference, random = yardstick("resource_collection", dict(n_agents=n), list(seeds))
-        scores = {cls: normalised_score(np.mean([run_episode(env, cls(), s) for s in seeds]), reference, random)
-                  for cls in (LocalAssignAndGo, ReactiveAssignAndGo)}
-        smooth = normalised_score(np.mean([run_episode(env, ReactiveAssignAndGo(gain=3.0), s) for s in seeds]),
-                                  reference, random)
+        scores = {
+            cls: normalised_score(np.mean([run_episode(env, cls(), s) for s in seeds]), reference, random)
+            for cls in (LocalAssignAndGo, ReactiveAssignAndGo)
+        }
+        smooth = normalised_score(
+            np.mean([run_episode(env, ReactiveAssignAndGo(gain=3.0), s) for s in seeds]), reference, random
+        )
         assert scores[LocalAssignAndGo] < 0.8 and scores[ReactiveAssignAndGo] > 0.95 and smooth > 0.95
 
 
@@ -294,16 +329,19 @@ def test_every_registered_policy_plays_its_task_and_the_tables_are_registry_entr
         assert command.shape == (4, 2) and np.all(np.abs(command) <= env.v_max + 1e-12), name
     registered = list(SCRIPTED.values())
     assert set(REFERENCES) == set(TASKS) and set(TEACHERS) <= set(TASKS)
-    assert all(entry in registered and entry.task == task for table in (REFERENCES, TEACHERS)
-               for task, entry in table.items())
+    assert all(
+        entry in registered and entry.task == task for table in (REFERENCES, TEACHERS) for task, entry in table.items()
+    )
     assert set(EXPERTS) == {n for n, e in SCRIPTED.items() if hasattr(e.policy, "act_on_observations")} != set()
 
 
 def test_envs_stay_numpy_only_and_the_old_path_gives_the_same_objects() -> None:
     """Importing the scripted policies, the solver, the scoring and their old path (envs.references)
     loads neither torch nor SB3, and the old path holds the new modules' very objects."""
-    script = ("import sys, envs.assignment as a, envs.references as r, envs.scoring as s, envs.scripted as p\n"
-              "assert not [m for m in sys.modules if m.split('.')[0] in ('torch', 'stable_baselines3', 'sb3_hepn')]\n"
-              "assert all(getattr(r, n) is getattr(a, n, getattr(s, n, getattr(p, n, None))) for n in r.__all__)\n")
+    script = (
+        "import sys, envs.assignment as a, envs.references as r, envs.scoring as s, envs.scripted as p\n"
+        "assert not [m for m in sys.modules if m.split('.')[0] in ('torch', 'stable_baselines3', 'sb3_hepn')]\n"
+        "assert all(getattr(r, n) is getattr(a, n, getattr(s, n, getattr(p, n, None))) for n in r.__all__)\n"
+    )
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr

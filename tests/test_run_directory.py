@@ -78,8 +78,9 @@ def _tensors(obj: Any) -> list[th.Tensor]:
 
 def _state(model: HEPNPPO) -> list[th.Tensor]:
     """The policy's tensors and both optimizers' states."""
-    return _tensors([model.policy.state_dict(), model.policy.optimizer.state_dict(),
-                     model.policy.critic_optimizer.state_dict()])
+    return _tensors(
+        [model.policy.state_dict(), model.policy.optimizer.state_dict(), model.policy.critic_optimizer.state_dict()]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -156,10 +157,25 @@ def test_resume_with_no_readable_checkpoint_is_one_line_exit_2(finished_run, tmp
 def test_kill_9_then_resume_has_every_episode_once(tmp_path):
     n = 10 * ROLLOUT
     config = _config(tmp_path, n_timesteps=n)
-    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"),
-            "--checkpoint-every", str(2 * ROLLOUT), "--no-progress"]
-    proc = subprocess.Popen([sys.executable, "-m", "sb3_hepn", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    args = [
+        "train",
+        "--task",
+        "rendezvous",
+        "--config",
+        str(config),
+        "--runs",
+        str(tmp_path / "runs"),
+        "--checkpoint-every",
+        str(2 * ROLLOUT),
+        "--no-progress",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     run = run_directory(tmp_path / "runs", "rendezvous", "hepn", 0)
     deadline = time.time() + 240
     try:
@@ -272,8 +288,14 @@ def test_stop_request_restores_the_handlers():
 def test_sigterm_from_a_scheduler_saves_like_ctrl_c(tmp_path):
     config = _config(tmp_path, n_timesteps=10**6)
     args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
-    proc = subprocess.Popen([sys.executable, "-m", "sb3_hepn", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
     run = run_directory(tmp_path / "runs", "rendezvous", "hepn", 0)
     deadline = time.time() + 240
     while time.time() < deadline and (not (run / "returns.csv").exists() or len(_steps(run)) < 3):
@@ -302,10 +324,13 @@ def test_a_second_training_in_a_locked_run_directory_is_one_line_exit_2(tmp_path
 
 def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
     run = tmp_path / "run"
-    code = ("import sys; from pathlib import Path; from sb3_hepn.run.run_files import lock_run_directory\n"
-            f"with lock_run_directory(Path({str(run)!r})):\n    print('locked', flush=True); sys.stdin.read()\n")
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            text=True)
+    code = (
+        "import sys; from pathlib import Path; from sb3_hepn.run.run_files import lock_run_directory\n"
+        f"with lock_run_directory(Path({str(run)!r})):\n    print('locked', flush=True); sys.stdin.read()\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
     try:
         assert proc.stdout.readline().strip() == "locked"
         with pytest.raises(FileExistsError, match=f"pid {proc.pid}"), lock_run_directory(run):
@@ -369,8 +394,10 @@ def test_resume_with_a_new_budget_updates_config_yml_and_safe_eval_works(finishe
     assert (run / "config.yml").read_bytes() == (finished_run / "config.yml").read_bytes()
 
     budget = _config(tmp_path, n_timesteps=4 * ROLLOUT)
-    assert main(["train", "--task", "rendezvous", "--config", str(budget), "--runs", runs, "--resume",
-                 "--no-progress"]) == 0
+    assert (
+        main(["train", "--task", "rendezvous", "--config", str(budget), "--runs", runs, "--resume", "--no-progress"])
+        == 0
+    )
     stored = yaml.safe_load((run / "config.yml").read_text())
     assert stored["config"]["rendezvous_v0"]["hepn"]["n_timesteps"] == 4 * ROLLOUT
     assert main(["eval", "--model", str(run / "model.zip"), "--episodes", "1", "--safe"]) == 0

@@ -86,15 +86,22 @@ def test_evaluate_policy_falls_back_to_sb3_for_other_vec_envs() -> None:
 
 def test_eval_callback_logs_team_episodes(tmp_path) -> None:
     venv = _venv(copies=2)
-    callback = EvalCallback(_venv(copies=2, seed=7), n_eval_episodes=3, eval_freq=8, log_path=str(tmp_path),
-                            best_model_save_path=str(tmp_path), verbose=0)
+    callback = EvalCallback(
+        _venv(copies=2, seed=7),
+        n_eval_episodes=3,
+        eval_freq=8,
+        log_path=str(tmp_path),
+        best_model_save_path=str(tmp_path),
+        verbose=0,
+    )
     model = _model(venv)
     model.learn(2 * 8 * venv.num_envs, callback=callback)
     results = np.load(tmp_path / "evaluations.npz")
     assert results["results"].shape == (2, 3) and results["ep_lengths"].shape == (2, 3)  # 3 team episodes each
     assert (results["ep_lengths"] == ENV["max_cycles"]).all()
     assert (tmp_path / "best_model.zip").exists() and callback.last_mean_reward == pytest.approx(
-        results["results"][-1].mean())
+        results["results"][-1].mean()
+    )
 
 
 def test_stock_ppo_refuses_hepn_policies_with_a_clear_message(tmp_path) -> None:
@@ -110,7 +117,8 @@ def test_vec_normalize_is_refused_for_symmetric_policies() -> None:
     for policy in ("HEPNPolicy", "EGNNPolicy", "ESPPolicy"):
         with pytest.raises(ValueError, match="VecNormalize"):
             _model(VecNormalize(_venv()), policy) if policy != "ESPPolicy" else HEPNPPO(
-                policy, VecNormalize(_venv()), n_steps=8, policy_kwargs=dict(net_arch=[8]))
+                policy, VecNormalize(_venv()), n_steps=8, policy_kwargs=dict(net_arch=[8])
+            )
     # rewards only: fine; the observations reach the policy as the env gives them
     venv = VecNormalize(_venv(), norm_obs=False)
     model = _model(venv)

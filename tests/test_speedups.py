@@ -22,15 +22,20 @@ import torch as th
 from envs import TASKS
 from sb3_hepn import HEPNPPO, make_vec_env
 
-GRAPH_POLICIES = [("HEPNPolicy", {}), ("EGNNPolicy", {}), ("GNNPolicy", {}),
-                  ("HEPNPolicy", dict(mean_radius=1.0, use_sin=True))]
+GRAPH_POLICIES = [
+    ("HEPNPolicy", {}),
+    ("EGNNPolicy", {}),
+    ("GNNPolicy", {}),
+    ("HEPNPolicy", dict(mean_radius=1.0, use_sin=True)),
+]
 SMALL = dict(hidden_dim=16, message_dim=8)
 
 
 def _model(task: str, policy: str, kwargs: dict, **env_kwargs) -> HEPNPPO:
     venv = make_vec_env(task, 2, dict(n_agents=5, visual_range=0.8, **env_kwargs), seed=0)
-    return HEPNPPO(policy, venv, n_steps=8, n_epochs=2, seed=0,
-                   policy_kwargs=dict(layout=venv.layout, **SMALL, **kwargs))
+    return HEPNPPO(
+        policy, venv, n_steps=8, n_epochs=2, seed=0, policy_kwargs=dict(layout=venv.layout, **SMALL, **kwargs)
+    )
 
 
 def _rows(model: HEPNPPO, n_rows: int, seed: int) -> th.Tensor:

@@ -91,8 +91,12 @@ def test_team_values_are_invariant(policy) -> None:
     t = torch.tensor([[0.7, -1.3]]).expand(len(obs), 2)
     moved = transform_observation(obs, venv.layout, q, t)
     with torch.no_grad():
-        torch.testing.assert_close(model.policy.predict_values(moved, team_size=4),
-                                   model.policy.predict_values(obs, team_size=4), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            model.policy.predict_values(moved, team_size=4),
+            model.policy.predict_values(obs, team_size=4),
+            rtol=1e-4,
+            atol=1e-5,
+        )
 
 
 def test_wrong_row_order_is_an_error() -> None:
@@ -108,8 +112,9 @@ def test_wrong_row_order_is_an_error() -> None:
     # rows [1, 0, 2, 3] are agent 1's view in its own node order [1, 0, 2, 3]: valid, and exact
     order = [1, 0, *range(2, len(part))]
     with torch.no_grad():
-        torch.testing.assert_close(model.policy.predict_values(obs[order], 4), model.policy.predict_values(obs)[order],
-                                   rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            model.policy.predict_values(obs[order], 4), model.policy.predict_values(obs)[order], rtol=1e-4, atol=1e-5
+        )
     with pytest.raises(ValueError, match="whole teams"):
         check_team_rows(part[:-1], layout, 4)
     with pytest.raises(ValueError, match="team_size=3"):

@@ -70,8 +70,11 @@ def marker(tmp_path: Path) -> Path:
     assert not path.exists(), "a payload ran"
 
 
-def _zip(members: list[tuple[str, bytes]] | dict[str, bytes], declared: dict[str, int] | None = None,
-         deflated: set[str] = frozenset()) -> bytes:
+def _zip(
+    members: list[tuple[str, bytes]] | dict[str, bytes],
+    declared: dict[str, int] | None = None,
+    deflated: set[str] = frozenset(),
+) -> bytes:
     """A zip written by hand, so that it can lie: ``declared`` sizes instead of the real ones,
     ``deflated`` members given as raw deflate streams (of ``declared`` bytes), any name, twice."""
     items = list(members.items()) if isinstance(members, dict) else members
@@ -80,10 +83,34 @@ def _zip(members: list[tuple[str, bytes]] | dict[str, bytes], declared: dict[str
         size = (declared or {}).get(name, len(data))
         crc = _zeros_crc(size) if name in deflated else zlib.crc32(data)
         method, encoded, offset = (8 if name in deflated else 0), name.encode(), local.tell()
-        local.write(struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0, crc, len(data), size,
-                                len(encoded), 0) + encoded + data)
-        central.write(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0, crc, len(data),
-                                  size, len(encoded), 0, 0, 0, 0, 0, offset) + encoded)
+        local.write(
+            struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0, crc, len(data), size, len(encoded), 0)
+            + encoded
+            + data
+        )
+        central.write(
+            struct.pack(
+                "<IHHHHHHIIIHHHHHII",
+                0x02014B50,
+                20,
+                20,
+                0,
+                method,
+                0,
+                0,
+                crc,
+                len(data),
+                size,
+                len(encoded),
+                0,
+                0,
+                0,
+                0,
+                0,
+                offset,
+            )
+            + encoded
+        )
     directory = central.getvalue()
     end = struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(items), len(items), len(directory), local.tell(), 0)
     return local.getvalue() + directory + end
@@ -145,9 +172,25 @@ def _outcome(load: Callable[[], Any], path: Path, observations: th.Tensor) -> st
 class _Mutations:
     """Seeded malformed versions of a real model zip, by category."""
 
-    HOSTILE = ["../..", "../../policy.pth", "/etc/passwd", "policy.pth/", "policy.pth/../data", "Policy.pth",
-               "policy.pth ", "policy.pth\x00x", "data/../policy.pth", "..\\..\\x.pth", "policy", "policy.pt",
-               "__class__.pth", "env.pth", "policy.optimizer.pth.bak", "é.pth", ".pth"]
+    HOSTILE = [
+        "../..",
+        "../../policy.pth",
+        "/etc/passwd",
+        "policy.pth/",
+        "policy.pth/../data",
+        "Policy.pth",
+        "policy.pth ",
+        "policy.pth\x00x",
+        "data/../policy.pth",
+        "..\\..\\x.pth",
+        "policy",
+        "policy.pt",
+        "__class__.pth",
+        "env.pth",
+        "policy.optimizer.pth.bak",
+        "é.pth",
+        ".pth",
+    ]
 
     def __init__(self, members: dict[str, bytes], marker: Path, seed: int) -> None:
         self.members, self.marker, self.rng = members, marker, np.random.default_rng(seed)
@@ -231,8 +274,9 @@ class _Mutations:
 
 
 @pytest.mark.parametrize("category", _Mutations.CATEGORIES)
-def test_malformed_zips_are_refused_in_one_line_before_reading_tensors(run, members, observations, marker,
-                                                                        tmp_path, category):
+def test_malformed_zips_are_refused_in_one_line_before_reading_tensors(
+    run, members, observations, marker, tmp_path, category
+):
     mutations = _Mutations(members, marker, seed=_Mutations.CATEGORIES.index(category))
     model = build_model(_run_config(n_timesteps=ROLLOUT), seed=0)
     set_parameters_safely(model, run / "model.zip")
@@ -274,8 +318,10 @@ def test_a_2_gib_tensor_declared_in_a_2_mb_zip_is_refused_at_once(run, members, 
 
 def test_safe_load_never_unpickles_data(run, members, observations, marker, tmp_path):
     data = json.loads(members["data"])
-    data["policy_class"] = {":type:": "<class 'type'>",
-                            ":serialized:": base64.b64encode(pickle.dumps(_Payload(marker))).decode()}
+    data["policy_class"] = {
+        ":type:": "<class 'type'>",
+        ":serialized:": base64.b64encode(pickle.dumps(_Payload(marker))).decode(),
+    }
     path = tmp_path / "run" / "model.zip"
     shutil.copytree(run, path.parent)
     path.write_bytes(_zip({**members, "data": json.dumps(data).encode()}))
@@ -284,10 +330,24 @@ def test_safe_load_never_unpickles_data(run, members, observations, marker, tmp_
 
 
 # ---------------------------------------------------------------------- config.yml
-TAGS = ["!!python/object/apply:builtins.open ['{marker}', 'w']", "!!python/name:os.system",
-        "!!python/object/new:builtins.open ['{marker}', 'w']", "!!python/module:os", "!!binary aGVsbG8=",
-        "!!set {{a: null}}", "!!timestamp 2001-12-14", "!!omap [a: 1]", "!!float nan", "!!float -.inf",
-        "!!int 99999999999999999999", "!!str 7", "!custom 1", "*undefined", "&a [*a]", "!!null ''"]
+TAGS = [
+    "!!python/object/apply:builtins.open ['{marker}', 'w']",
+    "!!python/name:os.system",
+    "!!python/object/new:builtins.open ['{marker}', 'w']",
+    "!!python/module:os",
+    "!!binary aGVsbG8=",
+    "!!set {{a: null}}",
+    "!!timestamp 2001-12-14",
+    "!!omap [a: 1]",
+    "!!float nan",
+    "!!float -.inf",
+    "!!int 99999999999999999999",
+    "!!str 7",
+    "!custom 1",
+    "*undefined",
+    "&a [*a]",
+    "!!null ''",
+]
 VALUES = [None, True, False, -1, 0, 10**30, -1e308, float("nan"), "x", "", [], {}, [1, 2], {"a": 1}, 0.5, "lin_x"]
 
 
@@ -365,8 +425,10 @@ def test_the_cli_refuses_malformed_files_with_exit_2_and_one_line(run, members, 
         if not must_refuse:
             continue
         model.write_bytes(data)
-        command = [["eval", "--model", str(model), "--episodes", "1", "--safe"],
-                   ["export", "--model", str(model), "--onnx", str(tmp_path / "a.onnx")]][i % 2]
+        command = [
+            ["eval", "--model", str(model), "--episodes", "1", "--safe"],
+            ["export", "--model", str(model), "--onnx", str(tmp_path / "a.onnx")],
+        ][i % 2]
         assert main(command) == 2, category
         err = capsys.readouterr().err
         assert err.startswith("error: ") and err.count("\n") == 1 and str(model) in err, err
@@ -384,8 +446,10 @@ def _foreign(run: Path, members: dict[str, bytes], marker: Path, rng: np.random.
     kind = ["payload", "other model", "unlisted", "other digest", "no manifest"][rng.integers(5)]
     if kind == "payload":  # a valid zip whose data would run code when unpickled
         data = json.loads(members["data"])
-        data["n_steps"] = {":type:": "<class 'int'>",
-                           ":serialized:": base64.b64encode(pickle.dumps(_Payload(marker))).decode()}
+        data["n_steps"] = {
+            ":type:": "<class 'int'>",
+            ":serialized:": base64.b64encode(pickle.dumps(_Payload(marker))).decode(),
+        }
         ckpt.write_bytes(_zip({**members, "data": json.dumps(data).encode()}))
     elif kind == "other model":
         ckpt.write_bytes(_zip(members))
@@ -408,8 +472,16 @@ def test_resume_unpickles_only_checkpoints_this_run_wrote(run, members, marker, 
             resume_model(copy / "checkpoints", config, seed=0)
         _check_error(info.value, copy / "checkpoints")
         assert "sha256" in str(info.value), kind
-    args = ["train", "--task", "rendezvous", "--config", str(_config(tmp_path, n_timesteps=2 * ROLLOUT)),
-            "--runs", str(tmp_path / "0" / "runs"), "--resume"]
+    args = [
+        "train",
+        "--task",
+        "rendezvous",
+        "--config",
+        str(_config(tmp_path, n_timesteps=2 * ROLLOUT)),
+        "--runs",
+        str(tmp_path / "0" / "runs"),
+        "--resume",
+    ]
     assert main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "refusing to unpickle" in err, err

@@ -170,6 +170,7 @@ def test_make_vec_env_bad_input():
         make_vec_env("rendezvous", n_envs=0)
     with pytest.raises(ValueError, match="n_agents"):
         make_vec_env("rendezvous", env_kwargs=dict(n_agents=0))
-    venv = make_vec_env(lambda **kw: make_parallel_env("pursuit", **kw), env_kwargs=dict(n_agents=2),
-                        centralised_critic=False)
+    venv = make_vec_env(
+        lambda **kw: make_parallel_env("pursuit", **kw), env_kwargs=dict(n_agents=2), centralised_critic=False
+    )
     assert venv.layout.critic is None and venv.layout.size == venv.observation_space.shape[0]

@@ -46,15 +46,25 @@ class EvalCallback(SB3EvalCallback):
     def _on_step(self) -> bool:
         if self.eval_freq <= 0 or self.n_calls % self.eval_freq:
             return True
-        rewards, lengths = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.n_eval_episodes,
-                                           render=self.render, deterministic=self.deterministic,
-                                           return_episode_rewards=True, warn=self.warn)
+        rewards, lengths = evaluate_policy(
+            self.model,
+            self.eval_env,
+            n_eval_episodes=self.n_eval_episodes,
+            render=self.render,
+            deterministic=self.deterministic,
+            return_episode_rewards=True,
+            warn=self.warn,
+        )
         if self.log_path is not None:
             self.evaluations_timesteps.append(self.num_timesteps)
             self.evaluations_results.append(rewards)
             self.evaluations_length.append(lengths)
-            np.savez(self.log_path, timesteps=self.evaluations_timesteps, results=self.evaluations_results,
-                     ep_lengths=self.evaluations_length)
+            np.savez(
+                self.log_path,
+                timesteps=self.evaluations_timesteps,
+                results=self.evaluations_results,
+                ep_lengths=self.evaluations_length,
+            )
         mean_reward, std_reward = float(np.mean(rewards)), float(np.std(rewards))
         self.last_mean_reward = mean_reward
         if self.verbose >= 1:

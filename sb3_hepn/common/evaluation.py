@@ -75,8 +75,11 @@ def evaluate(
         lengths.append(len(records))
         per_episode.append(base.episode_metrics(_stack(records)))
     summary: dict[str, Any] = {
-        "task": task, "episodes": episodes, "deterministic": deterministic,
-        "team_return_mean": float(np.mean(returns)), "team_return_std": float(np.std(returns)),
+        "task": task,
+        "episodes": episodes,
+        "deterministic": deterministic,
+        "team_return_mean": float(np.mean(returns)),
+        "team_return_std": float(np.std(returns)),
         "episode_length_mean": float(np.mean(lengths)),
     }
     for key in per_episode[0]:
@@ -84,8 +87,11 @@ def evaluate(
         summary[name] = float(np.mean([m[key] for m in per_episode]))
     if normalise:
         reference, random = yardstick(task, env_kwargs, [seed + k for k in range(episodes)])
-        summary.update(reference_return_mean=reference, random_return_mean=random,
-                       normalised_score=normalised_score(summary["team_return_mean"], reference, random))
+        summary.update(
+            reference_return_mean=reference,
+            random_return_mean=random,
+            normalised_score=normalised_score(summary["team_return_mean"], reference, random),
+        )
     if gif:
         write_gif(frames, gif)
         summary["gif"] = str(gif)
@@ -126,8 +132,9 @@ def evaluate_policy(
     if not isinstance(n_agents, int) or env.num_envs % n_agents:
         from stable_baselines3.common.evaluation import evaluate_policy as sb3_evaluate_policy
 
-        return sb3_evaluate_policy(model, env, n_eval_episodes, deterministic, render, callback, reward_threshold,
-                                   return_episode_rewards, warn)
+        return sb3_evaluate_policy(
+            model, env, n_eval_episodes, deterministic, render, callback, reward_threshold, return_episode_rewards, warn
+        )
     n_copies = env.num_envs // n_agents
     targets = np.array([(n_eval_episodes + k) // n_copies for k in range(n_copies)])
     counts = np.zeros(n_copies, dtype=int)
@@ -137,8 +144,9 @@ def evaluate_policy(
     observations, states = env.reset(), None
     episode_starts = np.ones(env.num_envs, dtype=bool)
     while (counts < targets).any():
-        actions, states = model.predict(observations, state=states, episode_start=episode_starts,
-                                        deterministic=deterministic)
+        actions, states = model.predict(
+            observations, state=states, episode_start=episode_starts, deterministic=deterministic
+        )
         observations, rewards, dones, infos = env.step(actions)
         team_returns += np.asarray(rewards, dtype=np.float64).reshape(n_copies, n_agents).mean(axis=1)
         team_lengths += 1

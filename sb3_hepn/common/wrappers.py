@@ -51,8 +51,9 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
         if local is not self._local_space:  # first call, or the base rebuilt its spaces (max_cycles set)
             base = self.env.unwrapped
             (low, high), (global_low, global_high) = base.observation_bounds(), base.observation_bounds(True)
-            self._space = spaces.Box(np.concatenate([low, global_low]), np.concatenate([high, global_high]),
-                                     dtype=np.float32)
+            self._space = spaces.Box(
+                np.concatenate([low, global_low]), np.concatenate([high, global_high]), dtype=np.float32
+            )
             self._local_space = local
         return self._space
 

@@ -117,8 +117,14 @@ class Controller:
     #: finite argument; beyond it a measurement is no physical state
     max_abs_state = MAGNITUDE_LIMIT
 
-    def __init__(self, policy: Any, env: Any, log_std: float | np.ndarray | None = None,
-                 initial_heading: tuple[float, float] = (1.0, 0.0), seed: int | None = None) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        log_std: float | np.ndarray | None = None,
+        initial_heading: tuple[float, float] = (1.0, 0.0),
+        seed: int | None = None,
+    ) -> None:
         self.env = _base_env(env)
         self.layout = self.env.observation_layout
         space = self.env.action_space(self.env.possible_agents[0])
@@ -152,8 +158,15 @@ class Controller:
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_model(cls, path: str | Path, task: str | None = None, env_kwargs: dict[str, Any] | None = None,
-                   device: str = "cpu", safe: bool = False, **kwargs: Any) -> Controller:
+    def from_model(
+        cls,
+        path: str | Path,
+        task: str | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        device: str = "cpu",
+        safe: bool = False,
+        **kwargs: Any,
+    ) -> Controller:
         """Load a saved :class:`~sb3_hepn.HEPNPPO` zip and build the task env.
 
         ``task`` and ``env_kwargs`` default to those in ``config.yml`` next to the zip (as the
@@ -193,8 +206,9 @@ class Controller:
         return cls(model.policy, cls._make_env(task, env_kwargs), **kwargs)
 
     @classmethod
-    def from_onnx(cls, path: str | Path, task: str, env_kwargs: dict[str, Any] | None = None,
-                  **kwargs: Any) -> Controller:
+    def from_onnx(
+        cls, path: str | Path, task: str, env_kwargs: dict[str, Any] | None = None, **kwargs: Any
+    ) -> Controller:
         """A controller that runs the ONNX actor of :func:`export_actor_onnx` with onnxruntime (no torch).
 
         :param path: the ``.onnx`` file
@@ -300,8 +314,13 @@ class Controller:
             an actor output that is not ``(N, 2)`` finite real numbers (the message names ``policy``)
         """
         rows = self.observations(
-            agent_positions, agent_velocities, agent_headings=agent_headings, prey_position=prey_position,
-            prey_velocity=prey_velocity, pool_positions=pool_positions, obstacle_positions=obstacle_positions,
+            agent_positions,
+            agent_velocities,
+            agent_headings=agent_headings,
+            prey_position=prey_position,
+            prey_velocity=prey_velocity,
+            pool_positions=pool_positions,
+            obstacle_positions=obstacle_positions,
         )
         try:
             action = _real_array("the actor's output", self._actor(rows[:, : self.layout.size]))

@@ -43,9 +43,7 @@ def as_policy(model_or_policy: Any):
 
     policy = getattr(model_or_policy, "policy", model_or_policy)
     if not isinstance(policy, MAPPOPolicy):
-        raise TypeError(
-            f"expected a HEPNPPO model or a MAPPOPolicy, got {type(model_or_policy).__name__}"
-        )
+        raise TypeError(f"expected a HEPNPPO model or a MAPPOPolicy, got {type(model_or_policy).__name__}")
     return policy
 
 
@@ -97,8 +95,9 @@ def synthetic_observations(layout, n: int = 64, seed: int = 0, p_present: float 
     return rows
 
 
-def env_observations(task: str | Any, env_kwargs: dict[str, Any] | None = None, n: int = 64,
-                     seed: int = 0) -> np.ndarray:
+def env_observations(
+    task: str | Any, env_kwargs: dict[str, Any] | None = None, n: int = 64, seed: int = 0
+) -> np.ndarray:
     """``n`` real actor rows (``env.observation_rows``) of ``task`` from resets and random steps.
 
     :param task: a task name (one of ``envs.TASKS``) or a swarm env instance
@@ -163,13 +162,30 @@ def export_actor_onnx(model_or_policy: Any, path: str | Path, opset: int = 17, c
             return action
 
     dummy = th.zeros(2, policy.layout.actor.size, dtype=th.float32)
-    return trace_to_onnx(policy, ActorGraph(), (dummy,), path, ["observation"], ["action"],
-                         {"observation": {0: "batch"}, "action": {0: "batch"}}, opset, {"clipped": clip})
+    return trace_to_onnx(
+        policy,
+        ActorGraph(),
+        (dummy,),
+        path,
+        ["observation"],
+        ["action"],
+        {"observation": {0: "batch"}, "action": {0: "batch"}},
+        opset,
+        {"clipped": clip},
+    )
 
 
-def trace_to_onnx(policy: Any, graph: Any, inputs: tuple, path: Path, input_names: list[str],
-                  output_names: list[str], dynamic_axes: dict[str, dict[int, str]], opset: int,
-                  meta: dict[str, Any]) -> Path:
+def trace_to_onnx(
+    policy: Any,
+    graph: Any,
+    inputs: tuple,
+    path: Path,
+    input_names: list[str],
+    output_names: list[str],
+    dynamic_axes: dict[str, dict[int, str]],
+    opset: int,
+    meta: dict[str, Any],
+) -> Path:
     """Trace ``graph`` (a module over ``policy``'s networks) to ONNX at ``path`` with TorchScript's
     exporter (``dynamo=False``), in eval mode on the CPU, and record the policy's metadata.
 
@@ -191,8 +207,16 @@ def trace_to_onnx(policy: Any, graph: Any, inputs: tuple, path: Path, input_name
             # time; the legacy-exporter notice is expected
             warnings.simplefilter("ignore", category=th.jit.TracerWarning)
             warnings.simplefilter("ignore", category=DeprecationWarning)
-            th.onnx.export(graph.to("cpu"), inputs, str(path), dynamo=False, opset_version=opset,
-                           input_names=input_names, output_names=output_names, dynamic_axes=dynamic_axes)
+            th.onnx.export(
+                graph.to("cpu"),
+                inputs,
+                str(path),
+                dynamo=False,
+                opset_version=opset,
+                input_names=input_names,
+                output_names=output_names,
+                dynamic_axes=dynamic_axes,
+            )
     finally:
         policy.to(device)
         policy.set_training_mode(was_training)
@@ -228,7 +252,9 @@ def optional_import(module: str, extra: str) -> ModuleType:
             raise
         raise ModuleNotFoundError(
             f"{module} is not installed; ONNX {extra} needs the {extra!r} extra: pip install 'sb3-hepn[{extra}]' "
-            f"(from a checkout: pip install '.[{extra}]')", name=module) from None
+            f"(from a checkout: pip install '.[{extra}]')",
+            name=module,
+        ) from None
 
 
 def onnx_session(path: str | Path, extra: str = "deploy"):
@@ -241,9 +267,17 @@ def onnx_session(path: str | Path, extra: str = "deploy"):
     return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
 
 
-def check_onnx(path: str | Path, policy: Any, n: int = 64, atol: float = 1e-5, rtol: float = 0.0,
-               observations: np.ndarray | None = None, task: str | None = None,
-               env_kwargs: dict[str, Any] | None = None, seed: int = 0) -> float:
+def check_onnx(
+    path: str | Path,
+    policy: Any,
+    n: int = 64,
+    atol: float = 1e-5,
+    rtol: float = 0.0,
+    observations: np.ndarray | None = None,
+    task: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> float:
     """Check that the ONNX actor at ``path`` reproduces the torch actor of ``policy``.
 
     The observations, in order of preference: ``observations`` (actor rows, or full rows
@@ -290,8 +324,9 @@ def check_onnx(path: str | Path, policy: Any, n: int = 64, atol: float = 1e-5, r
     return err
 
 
-def export_gcs_onnx(model_or_policy: Any, path: str | Path, part: str = "team", opset: int = 17,
-                    clip: bool = False) -> Path:
+def export_gcs_onnx(
+    model_or_policy: Any, path: str | Path, part: str = "team", opset: int = 17, clip: bool = False
+) -> Path:
     """Export a GCS actor to ONNX: the whole team decision, or its two halves.
 
     - ``part="team"``: ``"observation"`` ``(T * N, D)`` local rows of whole teams (row ``k * N + a``
@@ -355,8 +390,10 @@ def export_gcs_onnx(model_or_policy: Any, path: str | Path, part: str = "team", 
     names, outputs = ["observation"], ["action"]
     axes: dict[str, dict[int, str]] = {"observation": {0: "rows"}, "action": {0: "rows"}}
     if part == "generator":
-        outputs, axes = ["structure", "level"], {"observation": {0: "rows"}, "structure": {0: "teams"},
-                                                  "level": {0: "teams"}}
+        outputs, axes = (
+            ["structure", "level"],
+            {"observation": {0: "rows"}, "structure": {0: "teams"}, "level": {0: "teams"}},
+        )
     elif part == "actor":
         inputs += (th.zeros(2 * n, n - 1, 1 + actor.action_dim),)
         names.append("parents")

@@ -106,7 +106,7 @@ def dag_levels(edges: Tensor, max_depth: int, weights: Tensor | None = None) -> 
     index = th.arange(n, device=edges.device)
     for d in range(max_depth - 1):
         live = remaining[..., :, None] * remaining[..., None, :]
-        indeg = (edges * live).sum(-2)                                     # parents still to act
+        indeg = (edges * live).sum(-2)  # parents still to act
         cut = (cost * live).sum(-2) + (1.0 - remaining) * (cost.sum((-2, -1))[..., None] + 1.0)
         sources = remaining * (indeg < 0.5)
         least = (index == cut.argmin(-1, keepdim=True)).to(edges.dtype) * remaining
@@ -173,9 +173,9 @@ def state_uniforms(state: Tensor, n: int) -> Tensor:
     :param state: ``(T, K)`` any features that identify the team state (GCS: the agents' ego blocks)
     :param n: agents per team
     """
-    bits = state.detach().to(th.float32).contiguous().view(th.int32).to(th.int64) % _PRIME   # (T, K)
+    bits = state.detach().to(th.float32).contiguous().view(th.int32).to(th.int64) % _PRIME  # (T, K)
     weights = _hash_weights(bits.shape[-1]).to(bits.device)
-    key = ((bits * weights) % _PRIME).sum(-1) % _PRIME                                        # (T,)
+    key = ((bits * weights) % _PRIME).sum(-1) % _PRIME  # (T,)
     pair = th.arange(n * n, device=bits.device).reshape(n, n)
     x = (key[:, None, None] + pair * 1640531527) % _PRIME
     for a, b in ((1103515245, 12345), (69069, 1), (48271, 11), (16807, 7)):
@@ -198,8 +198,8 @@ class _AttentionBlock(nn.Module):
         self.scale = 1.0 / math.sqrt(dim)
 
     def forward(self, h: Tensor) -> Tensor:
-        q, k, v = self.query(h), self.key(h), self.value(h)                      # (T, N, dim) each
-        attention = th.softmax((q @ k.transpose(-1, -2)) * self.scale, -1)       # (T, N, N)
+        q, k, v = self.query(h), self.key(h), self.value(h)  # (T, N, dim) each
+        attention = th.softmax((q @ k.transpose(-1, -2)) * self.scale, -1)  # (T, N, N)
         h = self.norm1(h + self.out(attention @ v))
         return self.norm2(h + self.ffn(h))
 
@@ -232,7 +232,8 @@ def priority_order(priority: Tensor) -> Tensor:
     index = th.arange(n, device=priority.device)
     before = (priority[..., :, None] > priority[..., None, :]).to(priority.dtype)
     tie = (priority[..., :, None] == priority[..., None, :]).to(priority.dtype) * (index[:, None] < index).to(
-        priority.dtype)
+        priority.dtype
+    )
     return before + tie
 
 
@@ -260,8 +261,9 @@ class DAGGenerator(nn.Module):
     :param n_layers: attention blocks of the encoder
     """
 
-    def __init__(self, obs_dim: int, n_agents: int, hidden_dim: int = 64, message_dim: int = 16,
-                 n_layers: int = 2) -> None:
+    def __init__(
+        self, obs_dim: int, n_agents: int, hidden_dim: int = 64, message_dim: int = 16, n_layers: int = 2
+    ) -> None:
         super().__init__()
         self.n_agents = n_agents
         self.norm = nn.LayerNorm(obs_dim)
@@ -280,11 +282,11 @@ class DAGGenerator(nn.Module):
 
     def forward(self, local: Tensor) -> GeneratorOutput:
         """``(T, N, obs_dim)`` local rows of whole teams -> :class:`GeneratorOutput`."""
-        ids = th.zeros_like(local[..., :1]) + self.ids.to(local.dtype)                   # (T, N, N), traceable
+        ids = th.zeros_like(local[..., :1]) + self.ids.to(local.dtype)  # (T, N, N), traceable
         h = self.embed(th.cat([self.norm(local), ids], -1))
         for block in self.encoder:
             h = block(h)
-        pair = th.relu(self.left(h)[..., :, None, :] + self.right(h)[..., None, :, :])   # (T, N, N, msg)
+        pair = th.relu(self.left(h)[..., :, None, :] + self.right(h)[..., None, :, :])  # (T, N, N, msg)
         edge = th.sigmoid(self.score(pair)[..., 0]) * off_diagonal(self.n_agents, local)
         priority = self.rank(h)[..., 0]
         order = th.sigmoid((priority[..., :, None] - priority[..., None, :]) / ORDER_TEMPERATURE)

@@ -49,8 +49,9 @@ def mask_graph(graph: Graph) -> Graph:
     absent slot holds has no influence, bit for bit (decentralised execution)."""
     X, H, A, mask = graph
     zero = torch.zeros((), dtype=X.dtype, device=X.device)
-    return Graph(torch.where(mask[..., None, None], X, zero), torch.where(mask[..., None], H, zero),
-                 edge_weights(A, mask), mask)
+    return Graph(
+        torch.where(mask[..., None, None], X, zero), torch.where(mask[..., None], H, zero), edge_weights(A, mask), mask
+    )
 
 
 def weighted_mean(w: Tensor, values: Tensor, eps: float = EPS) -> Tensor:
@@ -134,10 +135,11 @@ class EGNLayer(nn.Module):
         # phi_x: one scalar per channel, bounded with tanh in forward
         coord_hidden_dim = coord_hidden_dim or message_dim
         self.phi_x = nn.Sequential(
-            nn.Linear(message_dim, coord_hidden_dim), nn.SiLU(),
-            nn.Linear(coord_hidden_dim, n_channels, bias=False))
+            nn.Linear(message_dim, coord_hidden_dim), nn.SiLU(), nn.Linear(coord_hidden_dim, n_channels, bias=False)
+        )
         self.phi_h = nn.Sequential(
-            nn.Linear(hidden_dim + message_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim))
+            nn.Linear(hidden_dim + message_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)
+        )
         init_split_linear((self.w_i, self.w_j, self.w_e), 2 * hidden_dim + edge_in)
         nn.init.xavier_uniform_(self.phi_x[-1].weight, gain=coord_init_gain)
 
@@ -153,13 +155,13 @@ class EGNLayer(nn.Module):
         :param mask: (B, M) bool, present nodes
         :return: updated ``(X, H)``
         """
-        w = edge_weights(A, mask)                                  # (B, M, M)
-        d = X[:, :, None] - X[:, None, :]                          # (B, M, M, C, n)
+        w = edge_weights(A, mask)  # (B, M, M)
+        d = X[:, :, None] - X[:, None, :]  # (B, M, M, C, n)
         m = self.message(H, torch.cat([channel_pair_products(d, self.pairs), w[..., None]], -1))
         # x_i += weighted mean_j d_ij * tanh(phi_x(m_ij)), per channel
         X = X + weighted_mean(w, torch.tanh(self.phi_x(m))[..., None] * d, self.eps)
         # h_i += phi_h(h_i, weighted mean_j m_ij); absent nodes keep h
-        m_agg = weighted_mean(w, m, self.eps)                      # (B, M, msg)
+        m_agg = weighted_mean(w, m, self.eps)  # (B, M, msg)
         H = torch.where(mask[..., None], H + self.phi_h(torch.cat([H, m_agg], -1)), H)
         return X, H
 
@@ -187,7 +189,8 @@ class EGN(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList(
             EGNLayer(hidden_dim, n_channels, coord_init_gain, coord_hidden_dim, message_dim=message_dim)
-            for _ in range(n_layers))
+            for _ in range(n_layers)
+        )
 
     def forward(self, X: Tensor, H: Tensor, A: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Shapes as in :meth:`EGNLayer.forward`; returns ``(X^(L), H^(L))``."""
@@ -215,7 +218,8 @@ class MPNNLayer(nn.Module):
         self.w_e = nn.Linear(edge_dim, message_dim, bias=False)
         self.phi_e = nn.Sequential(nn.SiLU(), nn.Linear(message_dim, message_dim), nn.SiLU())
         self.phi_h = nn.Sequential(
-            nn.Linear(hidden_dim + message_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim))
+            nn.Linear(hidden_dim + message_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim)
+        )
         init_split_linear((self.w_i, self.w_j, self.w_e), 2 * hidden_dim + edge_dim)
 
     def forward(self, H: Tensor, e: Tensor, w: Tensor, mask: Tensor) -> Tensor:

@@ -57,10 +57,26 @@ def observation_to_graph(part: torch.Tensor, layout: GraphLayout, use_sin: bool 
     ego_type = part.new_zeros(batch, 1, type_dim)
     ego_type[..., 0] = 1.0  # the ego is an agent
     scalars = [slots[..., f["dist"]], slots[..., f["cos"]]] + ([slots[..., f["sin"]]] if use_sin else [])
-    slot_h = torch.cat([part.new_zeros(batch, layout.n_slots, 1), slots[..., f["type"]], *scalars,
-                        slot_x[:, :, 1].norm(dim=-1, keepdim=True), slots[..., f["extra"]]], dim=-1)
-    ego_h = torch.cat([part.new_ones(batch, 1, 1), ego_type, part.new_zeros(batch, 1, len(scalars)),
-                       ego_x[:, None, 1].norm(dim=-1, keepdim=True), part.new_zeros(batch, 1, layout.n_extra)], dim=-1)
+    slot_h = torch.cat(
+        [
+            part.new_zeros(batch, layout.n_slots, 1),
+            slots[..., f["type"]],
+            *scalars,
+            slot_x[:, :, 1].norm(dim=-1, keepdim=True),
+            slots[..., f["extra"]],
+        ],
+        dim=-1,
+    )
+    ego_h = torch.cat(
+        [
+            part.new_ones(batch, 1, 1),
+            ego_type,
+            part.new_zeros(batch, 1, len(scalars)),
+            ego_x[:, None, 1].norm(dim=-1, keepdim=True),
+            part.new_zeros(batch, 1, layout.n_extra),
+        ],
+        dim=-1,
+    )
     H = torch.cat([ego_h, slot_h], dim=1)
 
     m = mask.to(part.dtype)
@@ -81,7 +97,7 @@ def team_graph(part: torch.Tensor, layout: GraphLayout) -> Graph:
     f = layout.offsets()
     _, slots = layout.split(part)
     m = mask.to(part.dtype)
-    centroid = (X[:, :, 0] * m[..., None]).sum(1) / m.sum(1, keepdim=True)         # (B, n)
+    centroid = (X[:, :, 0] * m[..., None]).sum(1) / m.sum(1, keepdim=True)  # (B, n)
     X = torch.stack([X[:, :, 0] - centroid[:, None], X[:, :, 1]], dim=2)
     type_dim = f["type"].stop - f["type"].start
     ego_type = part.new_zeros(part.shape[0], 1, type_dim)

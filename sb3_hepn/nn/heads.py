@@ -110,8 +110,7 @@ class HEPNHead(GraphHead):
     :param hepn_kwargs: the arguments of :class:`~sb3_hepn.nn.hepn.HEPN` after ``node_in_dim``
     """
 
-    def __init__(self, layout: GraphLayout, out: str, use_sin: bool = False, team: bool = False,
-                 **hepn_kwargs) -> None:
+    def __init__(self, layout: GraphLayout, out: str, use_sin: bool = False, team: bool = False, **hepn_kwargs) -> None:
         super().__init__(layout, out, use_sin, team)
         self.network = HEPN(self.in_dim, out=out, **hepn_kwargs)
 
@@ -177,8 +176,14 @@ class EGNNHead(GraphHead):
         message_dim = message_dim or hidden_dim
         self.norm = nn.LayerNorm(self.in_dim)
         self.embed = nn.Linear(self.in_dim, hidden_dim)
-        self.egn = EGN(hidden_dim, n_layers, n_channels, coord_init_gain=coord_init_gain,
-                       coord_hidden_dim=coord_hidden_dim, message_dim=message_dim)
+        self.egn = EGN(
+            hidden_dim,
+            n_layers,
+            n_channels,
+            coord_init_gain=coord_init_gain,
+            coord_hidden_dim=coord_hidden_dim,
+            message_dim=message_dim,
+        )
         self.register_buffer("pairs", th.triu_indices(n_channels, n_channels), persistent=False)
         self.register_buffer("ego_pairs", th.triu_indices(n_channels + 1, n_channels + 1), persistent=False)
         edge_in = self.pairs.shape[1] + 1
@@ -191,23 +196,25 @@ class EGNNHead(GraphHead):
         readout_in = self.ego_pairs.shape[1] + hidden_dim + message_dim
         self.psi_x = nn.Linear(message_dim, n_channels) if out == "action" else None
         if out == "action":
-            self.phi_o = nn.Sequential(nn.Linear(readout_in, hidden_dim), nn.SiLU(),
-                                       nn.Linear(hidden_dim, n_channels + 1))
+            self.phi_o = nn.Sequential(
+                nn.Linear(readout_in, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, n_channels + 1)
+            )
         else:
-            self.phi_o = nn.Sequential(nn.Linear(readout_in, hidden_dim), nn.SiLU(),
-                                       nn.Linear(hidden_dim, hidden_dim), nn.SiLU())
+            self.phi_o = nn.Sequential(
+                nn.Linear(readout_in, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU()
+            )
         self.phi_v = nn.Linear(hidden_dim, 1) if out == "value" else None
 
     def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:
         X0, H, A, mask = graph
         R = n_readout
         XL, HL = self.egn(X0, self.embed(self.norm(H)), A, mask)
-        r = XL[:, None] - XL[:, :R, None]                                  # (B, R, M, C, n)
-        w = A[:, :R]                                                       # (B, R, M), 0 on i=j and if absent
+        r = XL[:, None] - XL[:, :R, None]  # (B, R, M, C, n)
+        w = A[:, :R]  # (B, R, M), 0 on i=j and if absent
         e = th.cat([channel_pair_products(r, self.pairs), w[..., None]], -1)
         m = self.psi_e(split_first_layer(self.u_i, self.u_j, self.u_e, HL[:, :R], HL, e))  # (B, R, M, msg)
-        xhat = XL[:, :R] - X0[:, :R]                                       # (B, R, C, n)
-        basis = th.cat([xhat, X0[:, :R, 1:2]], 2)                          # (B, R, C+1, n) with the velocity
+        xhat = XL[:, :R] - X0[:, :R]  # (B, R, C, n)
+        basis = th.cat([xhat, X0[:, :R, 1:2]], 2)  # (B, R, C+1, n) with the velocity
         s = self.phi_o(th.cat([channel_pair_products(basis, self.ego_pairs), HL[:, :R], weighted_mean(w, m)], -1))
         if self.phi_v is not None:
             return self.phi_v(s)
@@ -256,9 +263,9 @@ class GNNHead(GraphHead):
 
     def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:
         X, H, w, mask = graph
-        Xf = X.flatten(-2)                                                 # (B, M, 2C) raw numbers
+        Xf = X.flatten(-2)  # (B, M, 2C) raw numbers
         h = self.embed(self.norm(th.cat([H, Xf], -1)))
-        e = th.cat([Xf[:, :, None] - Xf[:, None, :], w[..., None]], -1)    # (B, M, M, 2C + 1)
+        e = th.cat([Xf[:, :, None] - Xf[:, None, :], w[..., None]], -1)  # (B, M, M, 2C + 1)
         for layer in self.layers:
             h = layer(h, e, w, mask)
         return self.head(h[:, :n_readout])

@@ -57,14 +57,14 @@ class ActionModule(nn.Module):
     :param out_act: end with SiLU (critic features) or not (actor coefficients)
     """
 
-    def __init__(self, hidden_dim: int, n_channels: int, out_dim: int,
-                 out_act: bool = False) -> None:
+    def __init__(self, hidden_dim: int, n_channels: int, out_dim: int, out_act: bool = False) -> None:
         super().__init__()
-        self.register_buffer("pairs", torch.triu_indices(2 * n_channels, 2 * n_channels),
-                             persistent=False)
+        self.register_buffer("pairs", torch.triu_indices(2 * n_channels, 2 * n_channels), persistent=False)
         layers: list[nn.Module] = [
-            nn.Linear(self.pairs.shape[1] + 2 * hidden_dim, hidden_dim), nn.SiLU(),
-            nn.Linear(hidden_dim, out_dim)]
+            nn.Linear(self.pairs.shape[1] + 2 * hidden_dim, hidden_dim),
+            nn.SiLU(),
+            nn.Linear(hidden_dim, out_dim),
+        ]
         if out_act:
             layers.append(nn.SiLU())
         self.phi_o = nn.Sequential(*layers)
@@ -93,8 +93,7 @@ class QHead(nn.Module):
 
     def __init__(self, hidden_dim: int) -> None:
         super().__init__()
-        self.phi_q = nn.Sequential(
-            nn.Linear(hidden_dim + 1, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, 1))
+        self.phi_q = nn.Sequential(nn.Linear(hidden_dim + 1, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, 1))
 
     def forward(self, H_out: Tensor, action: Tensor) -> Tensor:
         """``(B, hid), (B, n) -> (B, 1)``."""
@@ -105,14 +104,14 @@ class QHead(nn.Module):
 class HEPNOutput(NamedTuple):
     """What :meth:`HEPN.forward` returns (heads read at node 0, the ego)."""
 
-    action: Tensor | None            # (B, n) actor mean (out="action")
-    value: Tensor | None             # (B, 1) V (out="value") or Q (out="q") at node 0
-    h_out: Tensor                    # (B, out_dim) Eq. 16 features at the ego
-    P: Tensor                        # (B, M, K) soft assignment
-    partition_loss: Tensor | None    # () mean over the batch (None when not computed)
+    action: Tensor | None  # (B, n) actor mean (out="action")
+    value: Tensor | None  # (B, 1) V (out="value") or Q (out="q") at node 0
+    h_out: Tensor  # (B, out_dim) Eq. 16 features at the ego
+    P: Tensor  # (B, M, K) soft assignment
+    partition_loss: Tensor | None  # () mean over the batch (None when not computed)
     partition_loss_per_graph: Tensor | None  # (B,)
-    node_action: Tensor | None       # (B, R, n) the actions at the readout nodes (out="action")
-    node_value: Tensor | None        # (B, R, 1) V at the readout nodes (out="value")
+    node_action: Tensor | None  # (B, R, n) the actions at the readout nodes (out="action")
+    node_value: Tensor | None  # (B, R, 1) V at the readout nodes (out="value")
 
 
 class HEPN(nn.Module):
@@ -214,8 +213,9 @@ class HEPN(nn.Module):
             if action is None:
                 raise ValueError("out='q' needs the action")
             value = self.q_head(H_out[:, 0], action)
-        return HEPNOutput(act, value, H_out[:, 0], g.P, None if part is None else part.mean(), part, node_action,
-                          node_value)
+        return HEPNOutput(
+            act, value, H_out[:, 0], g.P, None if part is None else part.mean(), part, node_action, node_value
+        )
 
     def q_value(self, h_out: Tensor, action: Tensor) -> Tensor:
         """``Q = phi_Q(H_out, ||a||_2)`` from a forward pass's ``h_out`` (out="q")."""

@@ -52,7 +52,7 @@ def cluster_pool(P: Tensor, V: Tensor, pooling: str = "mean", eps: float = EPS) 
         return pooled
     if pooling != "mean":
         raise ValueError(f"pooling must be 'mean' or 'sum', got {pooling!r}")
-    mass = P.sum(1).clamp_min(eps)                                  # (B, K)
+    mass = P.sum(1).clamp_min(eps)  # (B, K)
     return pooled / mass.reshape(*mass.shape, *([1] * (V.dim() - 2)))
 
 
@@ -97,7 +97,7 @@ class ClusterOutput(NamedTuple):
     X_high: Tensor  # (B, K, C, n)
     H_high: Tensor  # (B, K, hid)
     A_high: Tensor  # (B, K, K)
-    P: Tensor       # (B, M, K)
+    P: Tensor  # (B, M, K)
 
 
 class EquivariantClusterModule(nn.Module):
@@ -111,14 +111,12 @@ class EquivariantClusterModule(nn.Module):
     :param eps: guard of divisions by cluster mass and row sums
     """
 
-    def __init__(self, hidden_dim: int, n_clusters: int, pooling: str = "mean",
-                 eps: float = EPS) -> None:
+    def __init__(self, hidden_dim: int, n_clusters: int, pooling: str = "mean", eps: float = EPS) -> None:
         super().__init__()
         if pooling not in ("mean", "sum"):
             raise ValueError(f"pooling must be 'mean' or 'sum', got {pooling!r}")
         self.n_clusters, self.pooling, self.eps = n_clusters, pooling, eps
-        self.phi_p = nn.Sequential(
-            nn.Linear(hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, n_clusters))
+        self.phi_p = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, n_clusters))
 
     def forward(self, X: Tensor, H: Tensor, A: Tensor, mask: Tensor) -> ClusterOutput:
         """
@@ -140,14 +138,14 @@ def affinity(X_pos: Tensor, A: Tensor, mask: Tensor, sigma: float = 1.0) -> Tens
     :param A: (B, M, M), :param mask: (B, M)
     :return: W (B, M, M)
     """
-    X_pos = torch.where(mask[..., None], X_pos, torch.zeros((), dtype=X_pos.dtype,
-                                                           device=X_pos.device))
+    X_pos = torch.where(mask[..., None], X_pos, torch.zeros((), dtype=X_pos.dtype, device=X_pos.device))
     sq = (X_pos[:, :, None] - X_pos[:, None, :]).pow(2).sum(-1)
     return edge_weights(A, mask) * torch.exp(-sq / sigma**2)
 
 
-def partition_loss_terms(P: Tensor, X_pos: Tensor, A: Tensor, mask: Tensor,
-                         sigma: float = 1.0, eps: float = EPS) -> tuple[Tensor, Tensor]:
+def partition_loss_terms(
+    P: Tensor, X_pos: Tensor, A: Tensor, mask: Tensor, sigma: float = 1.0, eps: float = EPS
+) -> tuple[Tensor, Tensor]:
     """Per-graph ``L_cut = ||rownorm(P^T W P) - I||_F`` and
     ``L_orth = ||P^T P / ||P^T P||_F - I / sqrt(K)||_F``.
 
@@ -156,16 +154,16 @@ def partition_loss_terms(P: Tensor, X_pos: Tensor, A: Tensor, mask: Tensor,
     K = P.shape[-1]
     eye = torch.eye(K, dtype=P.dtype, device=P.device)
     Pt = P.transpose(1, 2)
-    cut = torch.linalg.matrix_norm(row_normalise(Pt @ affinity(X_pos, A, mask, sigma) @ P, eps)
-                                   - eye)
+    cut = torch.linalg.matrix_norm(row_normalise(Pt @ affinity(X_pos, A, mask, sigma) @ P, eps) - eye)
     S = Pt @ P
     S = S / torch.linalg.matrix_norm(S)[:, None, None].clamp_min(eps)
     orth = torch.linalg.matrix_norm(S - eye / math.sqrt(K))
     return cut, orth
 
 
-def partition_loss(P: Tensor, X_pos: Tensor, A: Tensor, mask: Tensor, sigma: float = 1.0,
-                   beta: float = 1.0, reduction: str = "mean") -> Tensor:
+def partition_loss(
+    P: Tensor, X_pos: Tensor, A: Tensor, mask: Tensor, sigma: float = 1.0, beta: float = 1.0, reduction: str = "mean"
+) -> Tensor:
     """Eq. 11 (reconstruction): ``L_part = L_cut + beta L_orth``.
 
     :param P: (B, M, K) soft assignment (absent rows 0)

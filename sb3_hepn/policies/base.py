@@ -335,8 +335,9 @@ class MAPPOPolicy(ActorCriticPolicy):
     def _normalized_values(self, features: th.Tensor, team_size: int | None = None) -> th.Tensor:
         return self._normalized_values_and_losses(features, team_size)[0]
 
-    def _normalized_values_and_losses(self, features: th.Tensor, team_size: int | None = None
-                                      ) -> tuple[th.Tensor, AuxiliaryLosses]:
+    def _normalized_values_and_losses(
+        self, features: th.Tensor, team_size: int | None = None
+    ) -> tuple[th.Tensor, AuxiliaryLosses]:
         part = features[:, self._critic_slice]
         if team_size is None:
             values, losses = outputs_and_losses(self.critic, part)
@@ -390,8 +391,13 @@ class MAPPOPolicy(ActorCriticPolicy):
             raise ValueError(f"the actor must return (B, {self.action_dim}) means, got {tuple(mean_actions.shape)}")
         values, critic_losses = self._normalized_values_and_losses(features, team_size)
         distribution = self._distribution(mean_actions)
-        return PolicyEvaluation(values, distribution.log_prob(actions), distribution.entropy(), mean_actions,
-                                merge_losses(actor_losses, critic_losses))
+        return PolicyEvaluation(
+            values,
+            distribution.log_prob(actions),
+            distribution.entropy(),
+            mean_actions,
+            merge_losses(actor_losses, critic_losses),
+        )
 
     def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """De-normalised values, log-likelihoods and entropies of ``actions`` for observation rows ``obs``."""

@@ -23,8 +23,9 @@ class _ESPModule(nn.Module):
 
     loss_name: str
 
-    def __init__(self, net: nn.Module, layout: GraphLayout, coef: float, translation_std: float,
-                 reflections: bool) -> None:
+    def __init__(
+        self, net: nn.Module, layout: GraphLayout, coef: float, translation_std: float, reflections: bool
+    ) -> None:
         super().__init__()
         self.net = net
         self.part_layout = ObservationLayout(actor=layout)  # a row holding this part only
@@ -114,8 +115,11 @@ class ESPPolicy(MAPPOMlpPolicy):
     ) -> None:
         if action_space.shape != (2,):
             raise ValueError(f"ESPPolicy needs planar actions of shape (2,), got {action_space.shape}")
-        for name, value in (("consistency_coef", consistency_coef), ("value_consistency_coef", value_consistency_coef),
-                            ("translation_std", translation_std)):
+        for name, value in (
+            ("consistency_coef", consistency_coef),
+            ("value_consistency_coef", value_consistency_coef),
+            ("translation_std", translation_std),
+        ):
             if not value >= 0:
                 raise ValueError(f"{name} must be >= 0, got {value!r}")
         self.consistency_coef, self.value_consistency_coef = float(consistency_coef), float(value_consistency_coef)
@@ -126,8 +130,10 @@ class ESPPolicy(MAPPOMlpPolicy):
         actor_net, critic_net = super()._build_actor_critic()
         critic_layout = self.layout.critic if self.layout.critic is not None else self.layout.actor
         augment = (self.translation_std, self.reflections)
-        return (ESPActor(actor_net, self.layout.actor, self.consistency_coef, *augment),
-                ESPCritic(critic_net, critic_layout, self.value_consistency_coef, *augment))
+        return (
+            ESPActor(actor_net, self.layout.actor, self.consistency_coef, *augment),
+            ESPCritic(critic_net, critic_layout, self.value_consistency_coef, *augment),
+        )
 
     def auxiliary_loss_weights(self) -> dict[str, float]:
         return {"consistency_loss": self.consistency_coef, "value_consistency_loss": self.value_consistency_coef}

@@ -78,9 +78,20 @@ class GCSActor(nn.Module):
     :param ortho_init: orthogonal initialisation of the action head (gain 0.01, as MAPPO's)
     """
 
-    def __init__(self, body: nn.Module, body_dim: int, layout: GraphLayout, action_space: spaces.Box,
-                 hidden_dim: int = 64, message_dim: int = 16, n_layers: int = 2, max_depth: int = 3,
-                 dag_coef: float = 1.0, depth_coef: float = 1.0, ortho_init: bool = True) -> None:
+    def __init__(
+        self,
+        body: nn.Module,
+        body_dim: int,
+        layout: GraphLayout,
+        action_space: spaces.Box,
+        hidden_dim: int = 64,
+        message_dim: int = 16,
+        n_layers: int = 2,
+        max_depth: int = 3,
+        dag_coef: float = 1.0,
+        depth_coef: float = 1.0,
+        ortho_init: bool = True,
+    ) -> None:
         super().__init__()
         n = team_size_of(layout)
         if set(layout.slot_types[: n - 1]) - {"agent"}:
@@ -145,8 +156,8 @@ class GCSActor(nn.Module):
         non-parent, whatever its action)."""
         executed = th.minimum(th.maximum(actions, self.low.to(actions.dtype)), self.high.to(actions.dtype))
         select = self.select.to(actions.dtype)
-        weight = th.einsum("tij,jmi->tjm", structure, select)                      # (T, N, N-1)
-        commands = th.einsum("jmi,tia->tjma", select, executed)                    # (T, N, N-1, A)
+        weight = th.einsum("tij,jmi->tjm", structure, select)  # (T, N, N-1)
+        commands = th.einsum("jmi,tia->tjma", select, executed)  # (T, N, N-1, A)
         return th.cat([weight[..., None], weight[..., None] * commands], -1).flatten(-2)
 
     def means(self, features: Tensor, structure: Tensor, actions: Tensor) -> Tensor:
@@ -272,12 +283,23 @@ class GCSPolicy(MAPPOMlpPolicy):
         if self.layout.critic is not None and team_size_of(self.layout.critic) != team_size_of(self.layout.actor):
             raise ValueError(
                 "GCS conditions each agent on every other agent's command, in agent order, so its local view "
-                "must hold one slot per other agent: train it on an env without max_neighbours")
+                "must hold one slot per other agent: train it on an env without max_neighbours"
+            )
         mlp_actor, critic = super()._build_actor_critic()  # MAPPO's MLPs; the actor's output layer is replaced
         body_dim = self._pi_arch[-1] if self._pi_arch else self.layout.actor.size
-        actor = GCSActor(mlp_actor[0], body_dim, self.layout.actor, self.action_space, self.hidden_dim,
-                         self.message_dim or self.hidden_dim, self.n_layers, self.max_depth, self.dag_coef,
-                         self.depth_coef, self.ortho_init)
+        actor = GCSActor(
+            mlp_actor[0],
+            body_dim,
+            self.layout.actor,
+            self.action_space,
+            self.hidden_dim,
+            self.message_dim or self.hidden_dim,
+            self.n_layers,
+            self.max_depth,
+            self.dag_coef,
+            self.depth_coef,
+            self.ortho_init,
+        )
         return actor, critic
 
     # ------------------------------------------------------------------ teams
@@ -292,8 +314,9 @@ class GCSPolicy(MAPPOMlpPolicy):
         if self.layout.critic is not None:
             check_team_rows(features[:, self._critic_slice], self.layout.critic, self.team_size)
 
-    def _normalized_values_and_losses(self, features: th.Tensor, team_size: int | None = None
-                                      ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
+    def _normalized_values_and_losses(
+        self, features: th.Tensor, team_size: int | None = None
+    ) -> tuple[th.Tensor, dict[str, th.Tensor]]:
         # the MLP critic reads each row alone: whole teams need nothing special
         return super()._normalized_values_and_losses(features, None)
 
@@ -332,8 +355,13 @@ class GCSPolicy(MAPPOMlpPolicy):
         means, actor_losses = self.actor.conditional_means(features[:, self._actor_slice], actions)
         values, critic_losses = self._normalized_values_and_losses(features)
         distribution = self._distribution(means)
-        return PolicyEvaluation(values, distribution.log_prob(actions), distribution.entropy(), means,
-                                merge_losses(actor_losses, critic_losses))
+        return PolicyEvaluation(
+            values,
+            distribution.log_prob(actions),
+            distribution.entropy(),
+            means,
+            merge_losses(actor_losses, critic_losses),
+        )
 
     def predict_local(
         self, observation: np.ndarray | dict[str, np.ndarray], deterministic: bool = True

@@ -148,9 +148,20 @@ class HEPNPolicy(GraphPolicy):
 
     def _head(self, layout: GraphLayout, out: str, team: bool = False) -> HEPNHead:
         return HEPNHead(
-            layout, out, self.use_sin, team, hidden_dim=self.hidden_dim, n_channels=2, n_layers=self.n_layers,
-            n_high_layers=self.n_high_layers, n_clusters=self.n_clusters, pooling=self.pooling, sigma=self.sigma,
-            beta=self.beta, coord_hidden_dim=self.coord_hidden_dim, message_dim=self.message_dim,
+            layout,
+            out,
+            self.use_sin,
+            team,
+            hidden_dim=self.hidden_dim,
+            n_channels=2,
+            n_layers=self.n_layers,
+            n_high_layers=self.n_high_layers,
+            n_clusters=self.n_clusters,
+            pooling=self.pooling,
+            sigma=self.sigma,
+            beta=self.beta,
+            coord_hidden_dim=self.coord_hidden_dim,
+            message_dim=self.message_dim,
         )
 
 
@@ -181,8 +192,16 @@ class EGNNPolicy(GraphPolicy):
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
     def _head(self, layout: GraphLayout, out: str, team: bool = False) -> EGNNHead:
-        return EGNNHead(layout, out, self.hidden_dim, self.n_layers, self.message_dim, self.coord_hidden_dim,
-                        use_sin=self.use_sin, team=team)
+        return EGNNHead(
+            layout,
+            out,
+            self.hidden_dim,
+            self.n_layers,
+            self.message_dim,
+            self.coord_hidden_dim,
+            use_sin=self.use_sin,
+            team=team,
+        )
 
 
 class GNNPolicy(GraphPolicy):
@@ -212,8 +231,9 @@ class GNNPolicy(GraphPolicy):
         use_sin: bool = True,
         **kwargs: Any,
     ) -> None:
-        super().__init__(observation_space, action_space, lr_schedule, layout=layout, n_layers=n_layers,
-                         use_sin=use_sin, **kwargs)
+        super().__init__(
+            observation_space, action_space, lr_schedule, layout=layout, n_layers=n_layers, use_sin=use_sin, **kwargs
+        )
 
     def _head(self, layout: GraphLayout, out: str, team: bool = False) -> GNNHead:
         return GNNHead(layout, out, self.hidden_dim, self.n_layers, self.message_dim, self.use_sin, team=team)

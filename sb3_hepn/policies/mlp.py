@@ -15,8 +15,9 @@ from sb3_hepn.policies.base import MAPPOPolicy
 __all__ = ["MAPPOMlpPolicy"]
 
 
-def _mlp(in_dim: int, hidden: list[int], activation_fn: type[nn.Module], feature_norm: bool,
-         hidden_layer_norm: bool) -> tuple[nn.Sequential, int]:
+def _mlp(
+    in_dim: int, hidden: list[int], activation_fn: type[nn.Module], feature_norm: bool, hidden_layer_norm: bool
+) -> tuple[nn.Sequential, int]:
     layers: list[nn.Module] = [nn.LayerNorm(in_dim)] if feature_norm else []
     last = in_dim
     for size in hidden:

@@ -46,7 +46,7 @@ def check_team_rows(part: Tensor, layout: GraphLayout, team_size: int, atol: flo
         raise ValueError(f"{part.shape[0]} rows are not whole teams of {team_size} agents")
     ego, slots = layout.split(part.reshape(-1, team_size, layout.size))
     f = layout.offsets()
-    seen = slots[:, 0, : team_size - 1]                                   # (T, N-1, slot) row 0's agent slots
+    seen = slots[:, 0, : team_size - 1]  # (T, N-1, slot) row 0's agent slots
     position = ego[:, :1, :2] + seen[..., f["rel_pos"]]
     ok = (ego[:, 1:, :2] - position).abs() <= atol * (1 + position.abs())
     ok &= (ego[:, 1:, 2:4] - seen[..., f["vel"]]).abs() <= atol * (1 + seen[..., f["vel"]].abs())
@@ -94,4 +94,3 @@ class TeamCritic(nn.Module):
     def forward(self, part: Tensor, team_size: int | None = None) -> Tensor:
         """:meth:`forward_with_losses` without the losses."""
         return self.forward_with_losses(part, team_size)[0]
-

@@ -62,7 +62,8 @@ class TeamRolloutBuffer(RolloutBuffer):
         rows (``None``: no expert, zeros)."""
         if expert_actions is not None:
             self.expert_actions[self.pos] = np.asarray(expert_actions, dtype=np.float32).reshape(
-                self.expert_actions.shape[1:])
+                self.expert_actions.shape[1:]
+            )
         super().add(*args, **kwargs)
 
     def add_truncation(self, row: int, final_observation: np.ndarray) -> None:

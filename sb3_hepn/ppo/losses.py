@@ -44,8 +44,10 @@ class LossWeights:
     def of(self, name: str) -> float:
         """The weight of auxiliary loss ``name`` (a ``KeyError`` naming the known ones if it has none)."""
         if name not in self.auxiliary:
-            raise KeyError(f"the policy returned an auxiliary loss {name!r} that has no weight "
-                           f"(weights are given for {sorted(self.auxiliary)})")
+            raise KeyError(
+                f"the policy returned an auxiliary loss {name!r} that has no weight "
+                f"(weights are given for {sorted(self.auxiliary)})"
+            )
         return self.auxiliary[name]
 
 
@@ -57,9 +59,15 @@ def value_error_loss(error: th.Tensor, huber_delta: float | None) -> th.Tensor:
     return F.huber_loss(error, th.zeros_like(error), reduction="none", delta=huber_delta)
 
 
-def mappo_losses(evaluation: PolicyEvaluation, samples: TeamRolloutSamples, advantages: th.Tensor,
-                 weights: LossWeights, clip_range: float, clip_range_vf: float | None,
-                 huber_delta: float | None) -> dict[str, th.Tensor]:
+def mappo_losses(
+    evaluation: PolicyEvaluation,
+    samples: TeamRolloutSamples,
+    advantages: th.Tensor,
+    weights: LossWeights,
+    clip_range: float,
+    clip_range_vf: float | None,
+    huber_delta: float | None,
+) -> dict[str, th.Tensor]:
     """The named losses of one chunk of rows; ``"loss"`` is their weighted total (see :class:`LossWeights`).
 
     :param evaluation: the policy's evaluation of the chunk's observations and actions
@@ -104,5 +112,12 @@ def mappo_losses(evaluation: PolicyEvaluation, samples: TeamRolloutSamples, adva
     with th.no_grad():
         clip_fraction = th.mean((th.abs(ratio - 1) > clip_range).float())
         approx_kl = th.mean((ratio - 1) - log_ratio)
-    return {"loss": loss, "policy_gradient_loss": policy_loss, "value_loss": value_loss,
-            "entropy_loss": entropy_loss, **auxiliary, "clip_fraction": clip_fraction, "approx_kl": approx_kl}
+    return {
+        "loss": loss,
+        "policy_gradient_loss": policy_loss,
+        "value_loss": value_loss,
+        "entropy_loss": entropy_loss,
+        **auxiliary,
+        "clip_fraction": clip_fraction,
+        "approx_kl": approx_kl,
+    }

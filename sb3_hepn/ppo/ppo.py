@@ -159,12 +159,27 @@ class HEPNPPO(OnPolicyAlgorithm):
             )
         # Deviation from PPO: batch_size=None means one minibatch (PPO insists on an integer)
         super().__init__(
-            policy, env, learning_rate=learning_rate, n_steps=n_steps, gamma=gamma, gae_lambda=gae_lambda,
-            ent_coef=ent_coef, vf_coef=vf_coef, max_grad_norm=max_grad_norm,  # type: ignore[arg-type]
-            use_sde=False, sde_sample_freq=-1, rollout_buffer_class=rollout_buffer_class,
-            rollout_buffer_kwargs=rollout_buffer_kwargs, stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, device=device, seed=seed,
-            _init_setup_model=False, supported_action_spaces=(spaces.Box,),
+            policy,
+            env,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,  # type: ignore[arg-type]
+            use_sde=False,
+            sde_sample_freq=-1,
+            rollout_buffer_class=rollout_buffer_class,
+            rollout_buffer_kwargs=rollout_buffer_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            _init_setup_model=False,
+            supported_action_spaces=(spaces.Box,),
         )
         for name, value in (("batch_size", batch_size), ("gradient_chunk_size", gradient_chunk_size)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
@@ -174,9 +189,12 @@ class HEPNPPO(OnPolicyAlgorithm):
         if not partition_coef >= 0:
             raise ValueError(f"partition_coef must be >= 0, got {partition_coef!r}")
         if isinstance(imitation_coef, (int, float)) and (
-                not imitation_coef >= 0 or (expert is None) != (imitation_coef == 0)):
-            raise ValueError(f"imitation_coef must be > 0 with an expert and 0 without one, got {imitation_coef!r} "
-                             f"with expert {expert!r}")
+            not imitation_coef >= 0 or (expert is None) != (imitation_coef == 0)
+        ):
+            raise ValueError(
+                f"imitation_coef must be > 0 with an expert and 0 without one, got {imitation_coef!r} "
+                f"with expert {expert!r}"
+            )
         if self.env is not None:
             buffer_size = self.env.num_envs * self.n_steps
             if normalize_advantage and min(buffer_size, batch_size or buffer_size) < 2:
@@ -215,8 +233,14 @@ class HEPNPPO(OnPolicyAlgorithm):
         if not issubclass(self.rollout_buffer_class, TeamRolloutBuffer):
             raise TypeError(f"rollout_buffer_class must subclass TeamRolloutBuffer, got {self.rollout_buffer_class}")
         self.rollout_buffer = self.rollout_buffer_class(
-            self.n_steps, self.observation_space, self.action_space, device=self.device,  # type: ignore[arg-type]
-            gamma=self.gamma, gae_lambda=self.gae_lambda, n_envs=self.n_envs, **self.rollout_buffer_kwargs,
+            self.n_steps,
+            self.observation_space,
+            self.action_space,
+            device=self.device,  # type: ignore[arg-type]
+            gamma=self.gamma,
+            gae_lambda=self.gae_lambda,
+            n_envs=self.n_envs,
+            **self.rollout_buffer_kwargs,
         )
         if not (isinstance(self.policy_class, type) and issubclass(self.policy_class, MAPPOPolicy)):
             raise TypeError(f"HEPNPPO trains MAPPOPolicy subclasses, got {self.policy_class!r}")
@@ -231,8 +255,11 @@ class HEPNPPO(OnPolicyAlgorithm):
                 "value targets itself (ValueNorm): drop VecNormalize or pass norm_obs=False"
             )
         self.policy = self.policy_class(  # type: ignore[assignment]
-            self.observation_space, self.action_space, self.lr_schedule,
-            critic_lr_schedule=self.critic_lr_schedule, **self.policy_kwargs,
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            critic_lr_schedule=self.critic_lr_schedule,
+            **self.policy_kwargs,
         )
         self.policy = self.policy.to(self.device)
         # as PPO._setup_model: schedules for policy and value clipping (and the imitation weight)
@@ -257,8 +284,14 @@ class HEPNPPO(OnPolicyAlgorithm):
         return callback
 
     @classmethod
-    def load(cls, path: Any, env: GymEnv | None = None, device: th.device | str = "auto",
-             custom_objects: dict[str, Any] | None = None, **kwargs: Any) -> HEPNPPO:  # type: ignore[override]
+    def load(
+        cls,
+        path: Any,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> HEPNPPO:  # type: ignore[override]
         """SB3's ``load``. Deviation: a model saved with an unbounded observation space (0.1.0) loads
         into an env whose space of the same shape now declares bounds (the env's space is kept)."""
         custom_objects = dict(custom_objects or {})
@@ -268,8 +301,12 @@ class HEPNPPO(OnPolicyAlgorithm):
             if hasattr(path, "seek"):
                 path.seek(0)  # a file object: SB3's load reads it again
             old = saved.get("observation_space") if saved else None
-            if isinstance(old, spaces.Box) and (old.shape, old.dtype) == (space.shape, space.dtype) and \
-                    np.all(np.isinf(old.low)) and np.all(np.isinf(old.high)):
+            if (
+                isinstance(old, spaces.Box)
+                and (old.shape, old.dtype) == (space.shape, space.dtype)
+                and np.all(np.isinf(old.low))
+                and np.all(np.isinf(old.high))
+            ):
                 custom_objects["observation_space"] = space
         return super().load(path, env=env, device=device, custom_objects=custom_objects, **kwargs)
 
@@ -285,8 +322,11 @@ class HEPNPPO(OnPolicyAlgorithm):
         """Set both learning rates from their schedules and log them (``optimizers`` is ignored)."""
         progress = self._current_progress_remaining
         actor_lr, critic_lr = self.lr_schedule(progress), self.critic_lr_schedule(progress)
-        for name, value in (("learning_rate", actor_lr), ("actor_learning_rate", actor_lr),
-                            ("critic_learning_rate", critic_lr)):
+        for name, value in (
+            ("learning_rate", actor_lr),
+            ("actor_learning_rate", actor_lr),
+            ("critic_learning_rate", critic_lr),
+        ):
             self.logger.record(f"train/{name}", value)
         update_learning_rate(self.policy.optimizer, actor_lr)
         update_learning_rate(self.policy.critic_optimizer, critic_lr)
@@ -347,8 +387,15 @@ class HEPNPPO(OnPolicyAlgorithm):
                     rollout_buffer.add_truncation(row, final)
             # Deviation: the expert's commands at the observed rows go into the buffer with them
             expert_actions = None if self.expert is None else self.expert(self._last_obs)
-            rollout_buffer.add(self._last_obs, actions, rewards, self._last_episode_starts, no_values, log_probs,
-                               expert_actions=expert_actions)
+            rollout_buffer.add(
+                self._last_obs,
+                actions,
+                rewards,
+                self._last_episode_starts,
+                no_values,
+                log_probs,
+                expert_actions=expert_actions,
+            )
             n_steps += 1
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
@@ -369,8 +416,16 @@ class HEPNPPO(OnPolicyAlgorithm):
         auxiliary = {"partition_loss": self.partition_coef, **self.policy.auxiliary_loss_weights()}
         return LossWeights(self.ent_coef, self.vf_coef, imitation_coef, auxiliary)
 
-    def chunk_losses(self, batch: TeamRolloutSamples, rows: slice, advantages: th.Tensor, weights: LossWeights,
-                     clip_range: float, clip_range_vf: float | None, team_size: int | None) -> dict[str, th.Tensor]:
+    def chunk_losses(
+        self,
+        batch: TeamRolloutSamples,
+        rows: slice,
+        advantages: th.Tensor,
+        weights: LossWeights,
+        clip_range: float,
+        clip_range_vf: float | None,
+        team_size: int | None,
+    ) -> dict[str, th.Tensor]:
         """The named losses of rows ``rows`` of a minibatch (:func:`~sb3_hepn.ppo.losses.mappo_losses`).
 
         :param batch: the minibatch
@@ -384,8 +439,10 @@ class HEPNPPO(OnPolicyAlgorithm):
         chunk = batch.chunk(rows)
         evaluation = self.policy.evaluate_actions_normalized(chunk.observations, chunk.actions, team_size)
         # Deviation from PPO: old values are stored de-normalised (for GAE) and re-normalised here
-        chunk = chunk._replace(returns=self.policy.normalize_values(chunk.returns),
-                               old_values=self.policy.normalize_values(chunk.old_values))
+        chunk = chunk._replace(
+            returns=self.policy.normalize_values(chunk.returns),
+            old_values=self.policy.normalize_values(chunk.old_values),
+        )
         return mappo_losses(evaluation, chunk, advantages[rows], weights, clip_range, clip_range_vf, self.huber_delta)
 
     def train(self) -> None:
@@ -431,8 +488,9 @@ class HEPNPPO(OnPolicyAlgorithm):
                 stats: dict[str, float] = defaultdict(float)
                 for start in range(0, n_rows, chunk):
                     weight = min(chunk, n_rows - start) / n_rows
-                    losses = self.chunk_losses(batch, slice(start, start + chunk), advantages, weights, clip_range,
-                                               clip_range_vf, team_size)
+                    losses = self.chunk_losses(
+                        batch, slice(start, start + chunk), advantages, weights, clip_range, clip_range_vf, team_size
+                    )
                     (losses["loss"] * weight).backward()
                     for name, value in losses.items():
                         stats[name] += weight * float(value.item())
@@ -463,16 +521,18 @@ class HEPNPPO(OnPolicyAlgorithm):
         if self.expert is not None:
             self.logger.record("train/imitation_coef", weights.imitation_coef)
 
-    def _log_update(self, logs: dict[str, list[float]], last_kls: list[float], clip_range: float,
-                    clip_range_vf: float | None) -> None:
+    def _log_update(
+        self, logs: dict[str, list[float]], last_kls: list[float], clip_range: float, clip_range_vf: float | None
+    ) -> None:
         """Log an update: each loss's mean over minibatches (``loss``: the last, ``approx_kl``:
         the last epoch's mean, as SB3 does), and the state of the critic and the schedules."""
         for name, values in logs.items():
             value = {"loss": values[-1], "approx_kl": np.mean(last_kls)}.get(name, np.mean(values))
             self.logger.record(f"train/{name}", value)
         buffer = self.rollout_buffer
-        self.logger.record("train/explained_variance",
-                           explained_variance(buffer.values.flatten(), buffer.returns.flatten()))
+        self.logger.record(
+            "train/explained_variance", explained_variance(buffer.values.flatten(), buffer.returns.flatten())
+        )
         self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
         if self.policy.value_norm is not None:
             mean, std = self.policy.value_norm.mean_std()
@@ -484,13 +544,23 @@ class HEPNPPO(OnPolicyAlgorithm):
             self.logger.record("train/clip_range_vf", clip_range_vf)
 
     def learn(
-        self: SelfHEPNPPO, total_timesteps: int, callback: MaybeCallback = None, log_interval: int = 1,
-        tb_log_name: str = "HEPNPPO", reset_num_timesteps: bool = True, progress_bar: bool = False,
+        self: SelfHEPNPPO,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "HEPNPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
     ) -> SelfHEPNPPO:
         try:
-            return super().learn(total_timesteps=total_timesteps, callback=callback, log_interval=log_interval,
-                                 tb_log_name=tb_log_name, reset_num_timesteps=reset_num_timesteps,
-                                 progress_bar=progress_bar)
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
         finally:
             # Deviation: an interrupted learn (Ctrl-C, an exception) closes its progress bar too
             bar, self._progress_bar = getattr(self, "_progress_bar", None), None

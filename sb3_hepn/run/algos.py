@@ -41,9 +41,13 @@ ALGOS: dict[str, AlgoSpec] = {
     "esp": AlgoSpec(HEPNPPO, "ESPPolicy", description="MLP with O(2) augmentation and a consistency loss (ESP)"),
     "gnn": AlgoSpec(HEPNPPO, "GNNPolicy", description="message-passing GNN on raw coordinates (not equivariant)"),
     "egnn": AlgoSpec(HEPNPPO, "EGNNPolicy", description="flat EGN actor and critic: HEPN without the hierarchy"),
-    "gcs": AlgoSpec(HEPNPPO, "GCSPolicy",
-                    description="GCS: a DAG generator and an MLP actor that acts after its parents (not equivariant)"),
-    "hepn-nopart": AlgoSpec(HEPNPPO, "HEPNPolicy", fixed={"partition_coef": 0.0},
-                            description="HEPN without the partition loss"),
+    "gcs": AlgoSpec(
+        HEPNPPO,
+        "GCSPolicy",
+        description="GCS: a DAG generator and an MLP actor that acts after its parents (not equivariant)",
+    ),
+    "hepn-nopart": AlgoSpec(
+        HEPNPPO, "HEPNPolicy", fixed={"partition_coef": 0.0}, description="HEPN without the partition loss"
+    ),
     "hepn": AlgoSpec(HEPNPPO, "HEPNPolicy", description="HEPN actor and critic, partition loss"),
 }

@@ -41,8 +41,9 @@ def _check_output_dir(path: str, option: str) -> None:
     target = Path(path)
     existing = next((p for p in (target.absolute(), *target.absolute().parents) if p.exists()), None)
     if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK):
-        raise UsageError(f"{option} {path}: cannot create run directories there ({existing} is not a writable "
-                         "directory)")
+        raise UsageError(
+            f"{option} {path}: cannot create run directories there ({existing} is not a writable directory)"
+        )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -53,27 +54,53 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     train = sub.add_parser("train", help="train a policy on a task")
-    train.add_argument("--task", "--env", dest="task", required=True,
-                       help=f"the task: one of {', '.join(TASKS)}, or its env id ({TASKS[0]}_v0, ...)")
+    train.add_argument(
+        "--task",
+        "--env",
+        dest="task",
+        required=True,
+        help=f"the task: one of {', '.join(TASKS)}, or its env id ({TASKS[0]}_v0, ...)",
+    )
     train.add_argument("--algo", default="hepn", help=f"the method: one of {', '.join(ALGOS)} (default: hepn)")
     train.add_argument("--config", help="RL-Zoo-style yaml (default: the shipped zoo_configs/<task>.yml)")
-    train.add_argument("-n", "--n-timesteps", "--steps", dest="steps", type=int,
-                       help="the budget in agent-steps (overrides n_timesteps)")
+    train.add_argument(
+        "-n",
+        "--n-timesteps",
+        "--steps",
+        dest="steps",
+        type=int,
+        help="the budget in agent-steps (overrides n_timesteps)",
+    )
     train.add_argument("--seed", type=int, default=0, help="random seed (default: 0); the run is <algo>_seed<k>")
-    train.add_argument("-f", "--log-folder", "--runs", dest="runs", default="runs",
-                       help="root of the run directories (default: runs)")
-    train.add_argument("--preset", choices=sorted(PRESETS),
-                       help="named settings over the config's: table1 is the supplement's Table 1 (MAPPO) for the "
-                            "trainer (n_steps 200, 5 epochs, one minibatch, lin_5e-4, ...)")
-    train.add_argument("--hyperparams", nargs="+", default=[], metavar="KEY:VALUE",
-                       help="section keys that override the config's, values in yaml (n_epochs:10 "
-                            "learning_rate:lin_3e-4 policy_kwargs:{hidden_dim: 128}); validated like the file")
-    train.add_argument("--env-kwargs", nargs="+", default=[], metavar="KEY:VALUE",
-                       help="env constructor arguments that override the config's (n_agents:8 visual_range:1.5)")
+    train.add_argument(
+        "-f", "--log-folder", "--runs", dest="runs", default="runs", help="root of the run directories (default: runs)"
+    )
+    train.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="named settings over the config's: table1 is the supplement's Table 1 (MAPPO) for the "
+        "trainer (n_steps 200, 5 epochs, one minibatch, lin_5e-4, ...)",
+    )
+    train.add_argument(
+        "--hyperparams",
+        nargs="+",
+        default=[],
+        metavar="KEY:VALUE",
+        help="section keys that override the config's, values in yaml (n_epochs:10 "
+        "learning_rate:lin_3e-4 policy_kwargs:{hidden_dim: 128}); validated like the file",
+    )
+    train.add_argument(
+        "--env-kwargs",
+        nargs="+",
+        default=[],
+        metavar="KEY:VALUE",
+        help="env constructor arguments that override the config's (n_agents:8 visual_range:1.5)",
+    )
     train.add_argument("--tensorboard-log", help="TensorBoard folder (default: tb/ in the run directory)")
     train.add_argument("--resume", action="store_true", help="continue from the newest checkpoint")
-    train.add_argument("--checkpoint-every", type=int,
-                       help="agent-steps between checkpoints (default: 10%% of the run)")
+    train.add_argument(
+        "--checkpoint-every", type=int, help="agent-steps between checkpoints (default: 10%% of the run)"
+    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     ev = sub.add_parser("eval", help="evaluate a saved model")
@@ -81,14 +108,21 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=20, help="team episodes to run (default: 20)")
     ev.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
     ev.add_argument("--gif", help="write the first episode as a GIF")
-    ev.add_argument("--safe", action="store_true",
-                    help="never unpickle the zip: rebuild from config.yml, load tensors only")
+    ev.add_argument(
+        "--safe", action="store_true", help="never unpickle the zip: rebuild from config.yml, load tensors only"
+    )
     ev.add_argument("--out", help="JSON output (default: eval.json beside the model)")
-    ev.add_argument("--seed", type=int, default=10_000,
-                    help="episode k starts from reset(seed=SEED + k) (default: 10000)")
-    ev.add_argument("--env-kwargs", nargs="+", default=[], metavar="KEY:VALUE",
-                    help="env arguments over the run's (n_agents:8, spawn_angle:3.14159): a graph policy's weights "
-                         "act on any team size; the default output is then eval_<key><value>...json")
+    ev.add_argument(
+        "--seed", type=int, default=10_000, help="episode k starts from reset(seed=SEED + k) (default: 10000)"
+    )
+    ev.add_argument(
+        "--env-kwargs",
+        nargs="+",
+        default=[],
+        metavar="KEY:VALUE",
+        help="env arguments over the run's (n_agents:8, spawn_angle:3.14159): a graph policy's weights "
+        "act on any team size; the default output is then eval_<key><value>...json",
+    )
 
     ex = sub.add_parser("export", help="export the actor to ONNX")
     ex.add_argument("--model", required=True, help="a model.zip of a run (rebuilt from its config.yml, tensors only)")
@@ -114,9 +148,15 @@ def cmd_train(args) -> None:
         _check_count(args.steps, "--n-timesteps", 10**12)
         config.n_timesteps = args.steps
     try:
-        run_dir = train(config, seed=args.seed, runs_root=args.runs, resume=args.resume,
-                        checkpoint_every=args.checkpoint_every, progress_bar=not args.no_progress,
-                        tensorboard_log=args.tensorboard_log)
+        run_dir = train(
+            config,
+            seed=args.seed,
+            runs_root=args.runs,
+            resume=args.resume,
+            checkpoint_every=args.checkpoint_every,
+            progress_bar=not args.no_progress,
+            tensorboard_log=args.tensorboard_log,
+        )
     except (FileExistsError, FileNotFoundError) as exc:
         raise UsageError(str(exc)) from None
     print(f"saved {run_dir / 'model.zip'}")
@@ -142,8 +182,15 @@ def cmd_eval(args) -> None:
     env_kwargs = run.get("env_kwargs")
     if changes:  # the same weights on another team size or start region (zero-shot transfer)
         model, env_kwargs = with_env_kwargs(model, run, changes, model_path.parent)
-    summary = evaluate(model, run["task"], env_kwargs, episodes=args.episodes,
-                       deterministic=not args.stochastic, seed=args.seed, gif=args.gif)
+    summary = evaluate(
+        model,
+        run["task"],
+        env_kwargs,
+        episodes=args.episodes,
+        deterministic=not args.stochastic,
+        seed=args.seed,
+        gif=args.gif,
+    )
     summary.update(model=str(model_path), algo=run["algo"], safe=args.safe, env_kwargs=env_kwargs)
     default_name = "eval" + "".join(f"_{key}{value}" for key, value in sorted(changes.items())) + ".json"
     out = Path(args.out) if args.out else model_path.parent / re.sub(r"[^A-Za-z0-9_.-]", "-", default_name)

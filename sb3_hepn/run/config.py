@@ -42,14 +42,33 @@ ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "policy_kwargs", "en
 #: named sets of settings that win over a config file's (and lose to the command line's overrides)
 PRESETS: dict[str, dict[str, Any]] = {
     # the supplement's Table 1 (MAPPO/HARL) for the trainer: what HEPNPPO's own defaults are
-    "table1": {"n_steps": 200, "batch_size": None, "n_epochs": 5, "learning_rate": "lin_5e-4",
-               "critic_learning_rate": "lin_5e-4", "clip_range": 0.2, "clip_range_vf": 0.2, "ent_coef": 0.01,
-               "vf_coef": 1.0, "gamma": 0.99, "gae_lambda": 0.95, "huber_delta": 10.0, "max_grad_norm": 10.0,
-               "critic_max_grad_norm": 10.0},
+    "table1": {
+        "n_steps": 200,
+        "batch_size": None,
+        "n_epochs": 5,
+        "learning_rate": "lin_5e-4",
+        "critic_learning_rate": "lin_5e-4",
+        "clip_range": 0.2,
+        "clip_range_vf": 0.2,
+        "ent_coef": 0.01,
+        "vf_coef": 1.0,
+        "gamma": 0.99,
+        "gae_lambda": 0.95,
+        "huber_delta": 10.0,
+        "max_grad_norm": 10.0,
+        "critic_max_grad_norm": 10.0,
+    },
     # learning from the team reward alone: no expert guidance, and HEPNPPO's own noise, entropy
     # bonus and partition loss (the learning grid trains every method so; docs/method.md, "Expert guidance")
-    "reward_only": {"expert": None, "imitation_coef": 0.0, "learning_rate": "lin_5e-4", "ent_coef": 0.01,
-                    "max_grad_norm": 10.0, "partition_coef": 1.0, "policy_kwargs": {"log_std_init": -0.5}},
+    "reward_only": {
+        "expert": None,
+        "imitation_coef": 0.0,
+        "learning_rate": "lin_5e-4",
+        "ent_coef": 0.01,
+        "max_grad_norm": 10.0,
+        "partition_coef": 1.0,
+        "policy_kwargs": {"log_std_init": -0.5},
+    },
 }
 #: the key of an env id's shared settings
 DEFAULTS_KEY = "defaults"
@@ -200,8 +219,9 @@ def merge_section(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, An
     return merged
 
 
-def load_config(path: str | Path, task: str, algo: str, overrides: dict[str, Any] | None = None,
-                preset: str | None = None) -> RunConfig:
+def load_config(
+    path: str | Path, task: str, algo: str, overrides: dict[str, Any] | None = None, preset: str | None = None
+) -> RunConfig:
     """Read and validate the section ``<task>_v0 -> <algo>`` of ``path``.
 
     :param path: the yaml file
@@ -278,8 +298,9 @@ def validate_section(section: dict[str, Any], task: str, algo: str, where: str) 
     for key in policy_kwargs:
         if key not in policy_params or key not in POLICY_FIELDS:
             raise ConfigError(f"{where}.policy_kwargs: unknown key {key!r}")
-    policy_kwargs = {key: _checked(POLICY_FIELDS, key, value, f"{where}.policy_kwargs")
-                     for key, value in policy_kwargs.items()}
+    policy_kwargs = {
+        key: _checked(POLICY_FIELDS, key, value, f"{where}.policy_kwargs") for key, value in policy_kwargs.items()
+    }
 
     algo_params = _parameters(spec.algorithm.__init__)
     algo_kwargs: dict[str, Any] = {}
@@ -305,8 +326,10 @@ def _check_expert(task: str, env: Any, algo_kwargs: dict[str, Any], where: str) 
     if expert is not None and getattr(env, "pool_visual_range", math.inf) != math.inf:
         raise ConfigError(f"{where}.expert: {expert!r} plans from every pool; it needs pool_visual_range: .inf")
     if (expert is None) != (coef == 0.0):
-        raise ConfigError(f"{where}: expert and imitation_coef go together (an expert with imitation_coef > 0, "
-                          f"or neither); got expert {expert!r}, imitation_coef {coef!r}")
+        raise ConfigError(
+            f"{where}: expert and imitation_coef go together (an expert with imitation_coef > 0, "
+            f"or neither); got expert {expert!r}, imitation_coef {coef!r}"
+        )
 
 
 #: the most VecEnv rows (copies x agents), and the largest rollout buffer (bytes of observations)
@@ -317,12 +340,16 @@ def _check_resources(env: Any, n_envs: int, n_steps: int, where: str) -> None:
     """Fail at once, with the numbers, on a run that would allocate more than the limits."""
     rows = n_envs * env.n_agents
     if rows > MAX_ROWS:
-        raise ConfigError(f"{where}.n_envs: {n_envs} copies x {env.n_agents} agents = {rows:,} rows, "
-                          f"more than the limit of {MAX_ROWS:,}")
+        raise ConfigError(
+            f"{where}.n_envs: {n_envs} copies x {env.n_agents} agents = {rows:,} rows, "
+            f"more than the limit of {MAX_ROWS:,}"
+        )
     size = 4 * n_steps * rows * (env.observation_layout.size + env.global_layout.size)
     if size > MAX_BUFFER_BYTES:
-        raise ConfigError(f"{where}.n_steps: the rollout buffer would hold {size / 1e9:.1f} GB of observations "
-                          f"(n_steps {n_steps} x {rows:,} rows), more than {MAX_BUFFER_BYTES / 1e9:g} GB")
+        raise ConfigError(
+            f"{where}.n_steps: the rollout buffer would hold {size / 1e9:.1f} GB of observations "
+            f"(n_steps {n_steps} x {rows:,} rows), more than {MAX_BUFFER_BYTES / 1e9:g} GB"
+        )
 
 
 def read_run_config(run_dir: str | Path) -> dict[str, Any]:
@@ -370,8 +397,9 @@ def validate_env_kwargs(task: str, env_kwargs: dict[str, Any], where: str) -> An
     """
     for key in env_kwargs:
         if key == "render_mode" or key not in env_parameters(task):
-            raise ConfigError(f"{where}: unknown key {key!r}" + (" (set by the harness)" if key == "render_mode"
-                                                                 else ""))
+            raise ConfigError(
+                f"{where}: unknown key {key!r}" + (" (set by the harness)" if key == "render_mode" else "")
+            )
     try:
         return make_parallel_env(task, **env_kwargs)
     except (TypeError, ValueError) as exc:

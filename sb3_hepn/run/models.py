@@ -38,8 +38,15 @@ def build_model(config: RunConfig, seed: int, tensorboard_log: str | None = None
     kwargs = {**config.algo_kwargs, **spec.fixed}
     if kwargs.get("expert") is not None:  # the config names the expert; the trainer takes the labeller
         kwargs["expert"] = make_expert(kwargs["expert"], config.task, config.env_kwargs, venv.layout)
-    return spec.algorithm(config.policy, venv, policy_kwargs=policy_kwargs, seed=seed,
-                          tensorboard_log=tensorboard_log, verbose=verbose, **kwargs)
+    return spec.algorithm(
+        config.policy,
+        venv,
+        policy_kwargs=policy_kwargs,
+        seed=seed,
+        tensorboard_log=tensorboard_log,
+        verbose=verbose,
+        **kwargs,
+    )
 
 
 def load_model(model_path: str | Path, safe: bool = False, device: str = "cpu") -> tuple[Any, dict[str, Any]]:
@@ -66,8 +73,9 @@ def load_model(model_path: str | Path, safe: bool = False, device: str = "cpu") 
     if not safe:
         return load_trusted_zip(model_path, ALGOS[algo].algorithm, device=device), run
     with config_errors(where, "cannot build the model it describes"):
-        model = build_model(validate_section(_run_section(run, where), task, algo, str(where)),
-                            seed=int(run.get("seed", 0)))
+        model = build_model(
+            validate_section(_run_section(run, where), task, algo, str(where)), seed=int(run.get("seed", 0))
+        )
     set_parameters_safely(model, model_path, device=device)
     return model, run
 
@@ -93,9 +101,11 @@ def with_policy_of(model: Any, config: RunConfig, seed: int) -> Any:
     other = build_model(config, seed)
     shapes = model.observation_space.shape, other.observation_space.shape
     if shapes[0] != shapes[1] and not ALGOS[config.algo].is_graph:
-        raise ConfigError(f"{config.algo} reads a fixed-size observation ({shapes[0][0]} values) and the new env "
-                          f"gives {shapes[1][0]}: only the graph methods "
-                          f"({', '.join(a for a, spec in ALGOS.items() if spec.is_graph)}) act on another team size")
+        raise ConfigError(
+            f"{config.algo} reads a fixed-size observation ({shapes[0][0]} values) and the new env "
+            f"gives {shapes[1][0]}: only the graph methods "
+            f"({', '.join(a for a, spec in ALGOS.items() if spec.is_graph)}) act on another team size"
+        )
     other.policy.load_state_dict(model.policy.state_dict())
     return other
 
@@ -126,8 +136,9 @@ def _tensor_files(algorithm: type) -> list[str]:
     return [f"{name}.pth" for name in object.__new__(algorithm)._get_torch_save_params()[0]]
 
 
-def check_model_zip(path: str | Path, tensor_files: Iterable[str], require_data: bool = True,
-                    max_member_bytes: int | None = None) -> None:
+def check_model_zip(
+    path: str | Path, tensor_files: Iterable[str], require_data: bool = True, max_member_bytes: int | None = None
+) -> None:
     """Check an SB3 model zip's structure without unpickling anything.
 
     It must be a zip whose members are exactly SB3's (``tensor_files``, ``data`` and SB3's extras;
@@ -160,12 +171,16 @@ def check_model_zip(path: str | Path, tensor_files: Iterable[str], require_data:
                 raise ConfigError(f"{path}: missing member {name!r}")
         declared = sum(info.file_size for info in infos)
         if declared > MAX_EXPANSION * path.stat().st_size + (1 << 20):
-            raise ConfigError(f"{path}: its members declare {declared} bytes, far more than the zip's "
-                              f"{path.stat().st_size} (a zip bomb?)")
+            raise ConfigError(
+                f"{path}: its members declare {declared} bytes, far more than the zip's "
+                f"{path.stat().st_size} (a zip bomb?)"
+            )
         for info in infos:
             if max_member_bytes is not None and info.filename.endswith(".pth") and info.file_size > max_member_bytes:
-                raise ConfigError(f"{path}: member {info.filename!r} declares {info.file_size} bytes, more than "
-                                  f"the {max_member_bytes} the model it describes can need")
+                raise ConfigError(
+                    f"{path}: member {info.filename!r} declares {info.file_size} bytes, more than "
+                    f"the {max_member_bytes} the model it describes can need"
+                )
         bad = archive.testzip()  # reads every member in blocks: bounded by the checks above
         if bad is not None:
             raise ConfigError(f"{path}: member {bad!r} is corrupt (CRC mismatch)")
@@ -214,8 +229,11 @@ def _check_optimizer_state(loaded: Any, optimizer: th.optim.Optimizer, where: st
     if not isinstance(loaded, dict) or set(loaded) != {"state", "param_groups"}:
         raise ConfigError(f"{where}: expected an optimizer state dict")
     loaded_groups, state = loaded["param_groups"], loaded["state"]
-    if (not isinstance(loaded_groups, list) or len(loaded_groups) != len(groups)
-            or any(not isinstance(g, dict) or g.get("params") != r["params"] for g, r in zip(loaded_groups, groups))):
+    if (
+        not isinstance(loaded_groups, list)
+        or len(loaded_groups) != len(groups)
+        or any(not isinstance(g, dict) or g.get("params") != r["params"] for g, r in zip(loaded_groups, groups))
+    ):
         raise ConfigError(f"{where}: its parameter groups are not the model's")
     for group in loaded_groups:
         for key, value in group.items():
@@ -230,10 +248,13 @@ def _check_optimizer_state(loaded: Any, optimizer: th.optim.Optimizer, where: st
             raise ConfigError(f"{where}: the state of parameter {index} is not {sorted(want)}")
         for key, value in entry.items():
             scalar = isinstance(value, (int, float)) and not isinstance(value, bool) and want[key].dim() == 0
-            if not scalar and not (isinstance(value, th.Tensor) and value.shape == want[key].shape
-                                   and value.dtype == want[key].dtype):  # a number: "step" of older torch
-                raise ConfigError(f"{where}: state {key!r} of parameter {index} is {_shape(value)}, "
-                                  f"the model's is {_shape(want[key])}")
+            if not scalar and not (
+                isinstance(value, th.Tensor) and value.shape == want[key].shape and value.dtype == want[key].dtype
+            ):  # a number: "step" of older torch
+                raise ConfigError(
+                    f"{where}: state {key!r} of parameter {index} is {_shape(value)}, "
+                    f"the model's is {_shape(want[key])}"
+                )
 
 
 def _storage_bytes(obj: Any, seen: dict[int, int] | None = None) -> int:
@@ -356,8 +377,10 @@ def resume_model(ckpt_dir: Path, config: RunConfig, seed: int, **kwargs: Any) ->
             continue
         if manifest.get(path.name) != sha256(path):
             state = "is not in" if path.name not in manifest else "differs from the one in"
-            raise ConfigError(f"{path}: not a checkpoint this run wrote (its sha256 {state} {ckpt_dir / MANIFEST}); "
-                              "refusing to unpickle it: remove it to resume from an older checkpoint")
+            raise ConfigError(
+                f"{path}: not a checkpoint this run wrote (its sha256 {state} {ckpt_dir / MANIFEST}); "
+                "refusing to unpickle it: remove it to resume from an older checkpoint"
+            )
         # fresh episodes after a resume, not a replay of the first ones
         venv = make_vec_env(config.task, config.n_envs, config.env_kwargs, seed=seed + steps)
         try:

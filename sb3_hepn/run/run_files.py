@@ -33,6 +33,7 @@ LOCK_FILE = ".lock"
 #: name prefix of the temporary files of atomic writes
 TMP_PREFIX = ".tmp_"
 
+
 def run_directory(root: str | Path, task: str, algo: str, seed: int) -> Path:
     """The run directory ``<root>/<task>/<algo>_seed<seed>``."""
     return Path(root) / task / f"{algo}_seed{seed}"
@@ -141,8 +142,13 @@ def remove_temporaries(*directories: Path) -> None:
 # ---------------------------------------------------------------------- config.yml
 def _run_payload(config: RunConfig, seed: int) -> dict[str, Any]:
     """The content of a run's ``config.yml``."""
-    return {"task": config.task, "algo": config.algo, "seed": seed, "env_kwargs": config.env_kwargs,
-            "config": config.to_yaml_dict()}
+    return {
+        "task": config.task,
+        "algo": config.algo,
+        "seed": seed,
+        "env_kwargs": config.env_kwargs,
+        "config": config.to_yaml_dict(),
+    }
 
 
 def write_config(run_dir: Path, config: RunConfig, seed: int) -> None:
@@ -178,11 +184,18 @@ def check_resumed_config(run_dir: Path, config: RunConfig, seed: int) -> None:
     stored = _flatten(read_yaml(path))
     wanted = _flatten(yaml.safe_load(yaml.safe_dump(_run_payload(config, seed))))  # as it would be stored
     missing = object()
-    differ = sorted({key.removeprefix(section) for key in stored.keys() | wanted.keys()
-                     if key != section + "n_timesteps" and stored.get(key, missing) != wanted.get(key, missing)})
+    differ = sorted(
+        {
+            key.removeprefix(section)
+            for key in stored.keys() | wanted.keys()
+            if key != section + "n_timesteps" and stored.get(key, missing) != wanted.get(key, missing)
+        }
+    )
     if differ:
-        raise ConfigError(f"{path}: the resumed config differs from the run's in {', '.join(differ)} (only "
-                          "n_timesteps may change): resume with the run's config or train in a new directory")
+        raise ConfigError(
+            f"{path}: the resumed config differs from the run's in {', '.join(differ)} (only "
+            "n_timesteps may change): resume with the run's config or train in a new directory"
+        )
 
 
 # ---------------------------------------------------------------------- checkpoints

@@ -63,10 +63,17 @@ class Field:
             return f"one of {list(self.choices)}"
         left = "(" if self.open_low else "["
         bounds = f" in {left}{self.low:g}, {self.high:g}]" if self.kind in ("int", "count", "float", "schedule") else ""
-        names = {"count": "an integer", "int": "an integer", "float": "a number", "bool": "true or false",
-                 "schedule": "a number or lin_<number>", "widths": "a list of layer sizes",
-                 "activation": f"one of {sorted(ACTIVATIONS)}", "optimizer": f"one of {sorted(OPTIMIZERS)}",
-                 "optimizer_kwargs": "a mapping of optimizer arguments"}
+        names = {
+            "count": "an integer",
+            "int": "an integer",
+            "float": "a number",
+            "bool": "true or false",
+            "schedule": "a number or lin_<number>",
+            "widths": "a list of layer sizes",
+            "activation": f"one of {sorted(ACTIVATIONS)}",
+            "optimizer": f"one of {sorted(OPTIMIZERS)}",
+            "optimizer_kwargs": "a mapping of optimizer arguments",
+        }
         return names[self.kind] + bounds + (" or null" if self.optional else "")
 
 

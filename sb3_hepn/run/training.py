@@ -49,8 +49,7 @@ class TeamReturnLogger(BaseCallback):
         new = not path.exists()
         # wall-clock seconds of training, continued from the last row of a resumed run
         rows = [] if new else list(csv.reader(path.read_text().splitlines()[-1:]))
-        self._offset = float(rows[0][-1]) if rows and len(rows[0]) == len(self.FIELDS) and rows[0][0].isdigit() \
-            else 0.0
+        self._offset = float(rows[0][-1]) if rows and len(rows[0]) == len(self.FIELDS) and rows[0][0].isdigit() else 0.0
         self._start = time.perf_counter()
         self._file = path.open("a", newline="")
         self._writer = csv.writer(self._file)
@@ -91,8 +90,9 @@ class TeamReturnLogger(BaseCallback):
             if episode is not None:
                 steps = self.num_timesteps
                 seconds = self._offset + time.perf_counter() - self._start
-                self._writer.writerow((steps, steps // self.n_agents, f"{episode['r']:.6g}", episode["l"],
-                                       f"{seconds:.2f}"))
+                self._writer.writerow(
+                    (steps, steps // self.n_agents, f"{episode['r']:.6g}", episode["l"], f"{seconds:.2f}")
+                )
                 self._file.flush()
         return True
 
@@ -177,7 +177,6 @@ class PeriodicCheckpoint(BaseCallback):
         return True
 
 
-
 # ---------------------------------------------------------------------- training
 def smoothing_window(n: int) -> int:
     """Episodes per moving mean: about the square root of their number (1 for a handful, 10 for
@@ -185,8 +184,9 @@ def smoothing_window(n: int) -> int:
     return int(min(100, max(1, round(np.sqrt(n)))))
 
 
-def plot_learning_curve(csv_path: Path, png_path: Path, title: str,
-                        yardstick: tuple[float, float] | None = None) -> None:
+def plot_learning_curve(
+    csv_path: Path, png_path: Path, title: str, yardstick: tuple[float, float] | None = None
+) -> None:
     """Plot ``returns.csv`` to ``png_path`` (atomically): every team episode and a moving mean
     against agent-steps (the unit of the budget and of TensorBoard), with the normalised score on
     the right axis when the task has a reference.
@@ -281,8 +281,13 @@ def train(
         try:
             with stop:
                 if remaining > 0:
-                    model.learn(remaining, callback=callbacks, reset_num_timesteps=not resume,
-                                tb_log_name="tb", progress_bar=progress_bar)
+                    model.learn(
+                        remaining,
+                        callback=callbacks,
+                        reset_num_timesteps=not resume,
+                        tb_log_name="tb",
+                        progress_bar=progress_bar,
+                    )
                 save_checkpoint(model, ckpt_dir)  # before model.zip: a kill in between loses nothing
                 atomic_write(run_dir / "model.zip", model.save)
         except TrainingInterrupted as exc:
@@ -295,6 +300,10 @@ def train(
         finally:
             returns.close()
             title = f"{config.task} / {config.algo} / seed {seed}"
-            plot_learning_curve(csv_path, run_dir / "learning_curve.png", title,
-                                yardstick(config.task, config.env_kwargs, list(range(10))))
+            plot_learning_curve(
+                csv_path,
+                run_dir / "learning_curve.png",
+                title,
+                yardstick(config.task, config.env_kwargs, list(range(10))),
+            )
     return run_dir

@@ -32,8 +32,9 @@ def test_hepn_under_the_fused_layers_equals_eager_hepn_on_every_task(ext, task):
     eager layer is back."""
     venv = make_vec_env(task, 2, dict(n_agents=5), seed=3)
     model = HEPNPPO("HEPNPolicy", venv, n_steps=8, seed=0, policy_kwargs=dict(layout=venv.layout))
-    obs = np.concatenate([venv.reset()] + [venv.step(np.random.default_rng(k).uniform(-1, 1, (venv.num_envs, 2)))[0]
-                                           for k in range(3)])
+    obs = np.concatenate(
+        [venv.reset()] + [venv.step(np.random.default_rng(k).uniform(-1, 1, (venv.num_envs, 2)))[0] for k in range(3)]
+    )
     obs = torch.as_tensor(obs, dtype=torch.float32)
     actions = torch.as_tensor(np.random.default_rng(0).uniform(-1, 1, (len(obs), 2)), dtype=torch.float32)
     policy = model.policy

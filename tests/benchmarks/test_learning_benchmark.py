@@ -11,8 +11,9 @@ TINY = dict(steps=192, n_agents=3, visual_range=1.0, transfer_agents=4, eval_epi
 
 
 def _cells(methods, tasks=("pursuit",), half_plane=True, seeds=(0,)):
-    return [dict(task=t, method=m, seed=s, half_plane=half_plane, **TINY)
-            for t in tasks for m in methods for s in seeds]
+    return [
+        dict(task=t, method=m, seed=s, half_plane=half_plane, **TINY) for t in tasks for m in methods for s in seeds
+    ]
 
 
 def test_local_grid_report_and_resume(tmp_path, capsys):
@@ -80,14 +81,23 @@ def test_grid_spec_expands_per_task_and_method():
     assert by_task["rendezvous"]["visual_range"] == 2.0 and by_task["pursuit"]["steps"] == 500_000
     assert sum(c["method"] == "hepn" for c in shipped) == 3 * 2 * 5  # 3 tasks, N = 4 and 8, 5 seeds
     assert sum(c["method"] == "gnn" for c in shipped) == 3 * 2 * 3
-    per_n = learning.grid_cells(yaml.safe_load(SPEC.replace("steps: 192", "steps: {3: 192, 6: 384}")
-                                               .replace("n_agents: [3]", "n_agents: [3, 6]")))
+    per_n = learning.grid_cells(
+        yaml.safe_load(
+            SPEC.replace("steps: 192", "steps: {3: 192, 6: 384}").replace("n_agents: [3]", "n_agents: [3, 6]")
+        )
+    )
     assert {(c["n_agents"], c["steps"]) for c in per_n} == {(3, 192), (6, 384)} and len(per_n) == 2 * len(cells)
     with pytest.raises(ValueError, match=r"no budget for N = \[6\]"):
-        learning.grid_cells(yaml.safe_load(SPEC.replace("steps: 192", "steps: {3: 192}")
-                                           .replace("n_agents: [3]", "n_agents: [3, 6]")))
-    for bad in ("tasks: {chess: {steps: 1}}", "tasks: {pursuit: {visual_range: 1.0}}", "tasks: {pursuit: {steps: 1}}",
-                "tasks: {pursuit: {steps: 1, methods: [ppo]}}", "tasks: {pursuit: {steps: 1, colour: red}}"):
+        learning.grid_cells(
+            yaml.safe_load(SPEC.replace("steps: 192", "steps: {3: 192}").replace("n_agents: [3]", "n_agents: [3, 6]"))
+        )
+    for bad in (
+        "tasks: {chess: {steps: 1}}",
+        "tasks: {pursuit: {visual_range: 1.0}}",
+        "tasks: {pursuit: {steps: 1}}",
+        "tasks: {pursuit: {steps: 1, methods: [ppo]}}",
+        "tasks: {pursuit: {steps: 1, colour: red}}",
+    ):
         with pytest.raises(ValueError, match="grid spec"):
             learning.grid_cells(yaml.safe_load(bad))
 

@@ -8,8 +8,12 @@ from benchmarks import probe
 from sb3_hepn.run.config import default_config, load_config
 from sb3_hepn.run.models import build_model
 
-OVERRIDES = {"env_kwargs": {"n_agents": 2, "max_cycles": 20}, "n_envs": 1, "n_steps": 16,
-             "policy_kwargs": {"net_arch": [16]}}
+OVERRIDES = {
+    "env_kwargs": {"n_agents": 2, "max_cycles": 20},
+    "n_envs": 1,
+    "n_steps": 16,
+    "policy_kwargs": {"net_arch": [16]},
+}
 
 
 def test_a_probe_trains_exactly_as_a_plain_run_and_records_every_checkpoint(tmp_path):
@@ -26,5 +30,4 @@ def test_a_probe_trains_exactly_as_a_plain_run_and_records_every_checkpoint(tmp_
     plain.learn(160)
     for (name, a), (_, b) in zip(model.policy.state_dict().items(), plain.policy.state_dict().items()):
         assert torch.equal(a, b), name
-    assert model.lr_schedule(model._current_progress_remaining) == plain.lr_schedule(
-        plain._current_progress_remaining)
+    assert model.lr_schedule(model._current_progress_remaining) == plain.lr_schedule(plain._current_progress_remaining)

@@ -50,21 +50,49 @@ def test_rows_memory_sizes_and_failures(monkeypatch):
     monkeypatch.setattr(throughput, "_subprocess_cell", fake_cell)
     monkeypatch.setattr(throughput, "vecenv_step", lambda *a: None)
     monkeypatch.setattr(throughput, "_rate", lambda step, agent_steps, seconds: 1000.0)
-    rows = throughput.throughput_rows(["sb3-mlp", "egnn", "gnn", "gcs"], [4, 32, 64], [32], copies=2, updates=3,
-                                      chunk=2048, overrides={("egnn", 32): 1024}, env_seconds=0.1, neighbours=8,
-                                      neighbour_agents=[64], dense_max_agents=32)
-    assert calls == [("sb3-mlp", 4, 3, 2048, None), ("egnn", 4, 3, 2048, None), ("gnn", 4, 3, 2048, None),
-                     ("gcs", 4, 3, 2048, None),
-                     ("sb3-mlp", 32, 0, 2048, None), ("egnn", 32, 0, 1024, None), ("gnn", 32, 0, 2048, None),
-                     ("gcs", 32, 0, 2048, None),
-                     ("sb3-mlp", 64, 3, 2048, None), ("gcs", 64, 3, 2048, None),  # not the dense graph methods
-                     ("sb3-mlp", 64, 3, 2048, 8), ("egnn", 64, 3, 2048, 8), ("gnn", 64, 3, 2048, 8)]  # nor GCS with k
+    rows = throughput.throughput_rows(
+        ["sb3-mlp", "egnn", "gnn", "gcs"],
+        [4, 32, 64],
+        [32],
+        copies=2,
+        updates=3,
+        chunk=2048,
+        overrides={("egnn", 32): 1024},
+        env_seconds=0.1,
+        neighbours=8,
+        neighbour_agents=[64],
+        dense_max_agents=32,
+    )
+    assert calls == [
+        ("sb3-mlp", 4, 3, 2048, None),
+        ("egnn", 4, 3, 2048, None),
+        ("gnn", 4, 3, 2048, None),
+        ("gcs", 4, 3, 2048, None),
+        ("sb3-mlp", 32, 0, 2048, None),
+        ("egnn", 32, 0, 1024, None),
+        ("gnn", 32, 0, 2048, None),
+        ("gcs", 32, 0, 2048, None),
+        ("sb3-mlp", 64, 3, 2048, None),
+        ("gcs", 64, 3, 2048, None),  # not the dense graph methods
+        ("sb3-mlp", 64, 3, 2048, 8),
+        ("egnn", 64, 3, 2048, 8),
+        ("gnn", 64, 3, 2048, 8),
+    ]  # nor GCS with k
     egnn32 = rows[5]
-    assert (egnn32["method"], egnn32["N"], egnn32["timing"], egnn32["chunk"], egnn32["x_sb3_mlp"]) == \
-        ("egnn", 32, "first update", 1024, 0.5)
+    assert (egnn32["method"], egnn32["N"], egnn32["timing"], egnn32["chunk"], egnn32["x_sb3_mlp"]) == (
+        "egnn",
+        32,
+        "first update",
+        1024,
+        0.5,
+    )
     assert rows[0]["chunk"] is None and rows[2]["failed"] and math.isnan(rows[2]["agent_steps_per_s"])
-    assert [(r["method"], r["skipped"]) for r in rows[8:12]] == [("sb3-mlp", False), ("egnn", True), ("gnn", True),
-                                                                ("gcs", False)]
+    assert [(r["method"], r["skipped"]) for r in rows[8:12]] == [
+        ("sb3-mlp", False),
+        ("egnn", True),
+        ("gnn", True),
+        ("gcs", False),
+    ]
     assert [(r["method"], r["neighbours"]) for r in rows[12:]] == [("sb3-mlp", 8), ("egnn", 8), ("gnn", 8)]
     text = throughput.format_report(rows, None, None, "s", "r")
     assert "| gnn | 4 | all | 3 after warm-up | 2048 | 1,000 | failed | - | failed |" in text
@@ -85,13 +113,42 @@ def test_tiny_run_end_to_end(tmp_path, monkeypatch):
     monkeypatch.chdir(ROOT)  # the cells run `python -m benchmarks.training_throughput`
     out = tmp_path / "throughput.md"
     # N=2 as a memory row (a single first update) keeps each cell to seconds; the fake-cell test covers the rest
-    throughput.main(["--agents", "2", "--memory-agents", "2", "--methods", "sb3-mlp", "hepn", "--copies", "1",
-                     "--env-seconds", "0.05", "--race-agents", "2", "--race-steps", "256", "--smoke",
-                     "--race-threads", "1", "--neighbours", "1", "--neighbour-agents", "2", "--out", str(out)])
+    throughput.main(
+        [
+            "--agents",
+            "2",
+            "--memory-agents",
+            "2",
+            "--methods",
+            "sb3-mlp",
+            "hepn",
+            "--copies",
+            "1",
+            "--env-seconds",
+            "0.05",
+            "--race-agents",
+            "2",
+            "--race-steps",
+            "256",
+            "--smoke",
+            "--race-threads",
+            "1",
+            "--neighbours",
+            "1",
+            "--neighbour-agents",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     text = out.read_text()
     rows = _table(text, "| method | N |")
-    assert [(r[0], r[1], r[2]) for r in rows] == [("sb3-mlp", "2", "all"), ("hepn", "2", "all"),
-                                                   ("sb3-mlp", "2", "1"), ("hepn", "2", "1")]
+    assert [(r[0], r[1], r[2]) for r in rows] == [
+        ("sb3-mlp", "2", "all"),
+        ("hepn", "2", "all"),
+        ("sb3-mlp", "2", "1"),
+        ("hepn", "2", "1"),
+    ]
     assert all(len(r) == 9 and all(_positive(r[i]) for i in (5, 6, 8)) for r in rows)
     assert rows[0][7] == rows[2][7] == "1.000" and _positive(rows[1][7]) and _positive(rows[3][7])
     assert "N = 2 agents, visual range 1.0, budget 256 agent-steps" in text
