@@ -149,7 +149,7 @@ def test_resume_with_no_readable_checkpoint_is_one_line_exit_2(finished_run, tmp
     assert main(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no readable checkpoint" in err and str(run / "checkpoints") in err, err
-    with pytest.raises(FileNotFoundError, match="no checkpoint to resume from"):
+    with pytest.raises(FileNotFoundError, match="no run to resume; train without --resume"):
         _train(tmp_path / "none", config=_run_config(), resume=True)
 
 
@@ -285,7 +285,8 @@ def test_stop_request_restores_the_handlers():
     assert {s: signal.getsignal(s) for s in StopRequest.SIGNALS} == before
 
 
-def test_sigterm_from_a_scheduler_saves_like_ctrl_c(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])  # a scheduler; a closed terminal
+def test_sigterm_from_a_scheduler_saves_like_ctrl_c(tmp_path, signum):
     config = _config(tmp_path, n_timesteps=10**6)
     args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
     proc = subprocess.Popen(
@@ -300,7 +301,7 @@ def test_sigterm_from_a_scheduler_saves_like_ctrl_c(tmp_path):
     deadline = time.time() + 240
     while time.time() < deadline and (not (run / "returns.csv").exists() or len(_steps(run)) < 3):
         time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signum)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "interrupted: saved" in out, err
     (ckpt,) = (run / "checkpoints").glob("ckpt_*.zip")

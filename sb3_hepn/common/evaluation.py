@@ -17,6 +17,7 @@ import numpy as np
 
 from envs import make_parallel_env
 from envs.scoring import normalised_score, yardstick
+from sb3_hepn.common.files import atomic_write, write_text
 from sb3_hepn.common.wrappers import CentralisedCriticWrapper
 
 
@@ -64,7 +65,8 @@ def evaluate(
         total, done = 0.0, False
         while not done:
             if gif and k == 0:
-                frames.append(annotate_frame(env.render(), len(records), total, ("agent", *base.entity_types)))
+                frame = annotate_frame(env.render(), len(records), total, ("agent", *base.entity_types))
+                frames.append(gif_frame(frame))
             agents = list(obs)
             actions, _ = model.predict(np.stack([obs[a] for a in agents]), deterministic=deterministic)
             obs, rewards, terms, truncs, _ = env.step(dict(zip(agents, actions)))
@@ -200,12 +202,27 @@ def annotate_frame(frame: np.ndarray, step: int, team_return: float, node_types:
     return np.asarray(image)
 
 
-def write_gif(frames: list[np.ndarray], path: str | Path, fps: int = 20) -> None:
+def gif_frame(frame: np.ndarray):
+    """One RGB frame as the 256-colour image a GIF stores (a byte per pixel, not three: an episode's
+    frames stay small in memory until :func:`write_gif`)."""
     from PIL import Image
 
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return Image.fromarray(frame).quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+
+
+def write_gif(frames: list, path: str | Path, fps: int = 20) -> None:
+    """Write frames (RGB arrays or :func:`gif_frame` images) as a looping GIF, atomically."""
+    from PIL import Image
+
+    images = [f if isinstance(f, Image.Image) else gif_frame(f) for f in frames]
+    atomic_write(
+        Path(path),
+        lambda tmp: images[0].save(
+            tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0
+        ),
+    )
 
 
 def write_json(summary: dict[str, Any], path: str | Path) -> None:
-    Path(path).write_text(json.dumps(summary, indent=2) + "\n")
+    """Write an evaluation summary as JSON, atomically."""
+    write_text(Path(path), json.dumps(summary, indent=2) + "\n")

@@ -18,6 +18,10 @@ class UsageError(Exception):
 #: seeds must fit numpy's and torch's seeding (episode k of an evaluation uses seed + k)
 MAX_SEED = 2**31 - 1
 MAX_EPISODES = 100_000
+#: the most frames ``eval --gif`` records (a 400 x 400 frame holds 160 kB until the GIF is written)
+MAX_GIF_FRAMES = 1_000
+#: the longest error line printed
+MAX_MESSAGE_CHARS = 400
 
 
 def _check_count(value: int | None, option: str, high: int, low: int = 1) -> None:
@@ -25,25 +29,43 @@ def _check_count(value: int | None, option: str, high: int, low: int = 1) -> Non
         raise UsageError(f"{option} must be an integer in [{low}, {high:,}], got {value}")
 
 
-def _check_output_file(path: str | None, option: str) -> None:
-    """Fail before any work on an output file that could not be written."""
-    if path is None:
-        return
-    target = Path(path)
-    if target.is_dir():
-        raise UsageError(f"{option} {path}: is a directory")
-    parent = next((p for p in target.absolute().parents if p.exists()), None)
-    if parent is None or not parent.is_dir() or not os.access(parent, os.W_OK):
-        raise UsageError(f"{option} {path}: cannot write there ({parent} is not a writable directory)")
+def _check_output_dir(path: str | Path, option: str) -> None:
+    """Fail before any work on a folder that could not be created or written: a part of its path
+    that is a file, a name over 255 bytes, or a nearest existing folder that cannot be written."""
+    from sb3_hepn.run.run_files import MAX_NAME_BYTES
+
+    target = Path(path).absolute()
+    too_long = [part for part in target.parts if len(part.encode()) > MAX_NAME_BYTES]
+    if too_long:
+        raise UsageError(f"{option} {path}: a name of {len(too_long[0].encode())} bytes, more than {MAX_NAME_BYTES}")
+    existing = next(p for p in (target, *target.parents) if p.exists())
+    if not existing.is_dir():
+        raise UsageError(f"{option} {path}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UsageError(f"{option} {path}: cannot create folders there ({existing} cannot be written)")
 
 
-def _check_output_dir(path: str, option: str) -> None:
-    target = Path(path)
-    existing = next((p for p in (target.absolute(), *target.absolute().parents) if p.exists()), None)
-    if existing is None or not existing.is_dir() or not os.access(existing, os.W_OK):
-        raise UsageError(
-            f"{option} {path}: cannot create run directories there ({existing} is not a writable directory)"
-        )
+def _short(message: str) -> str:
+    """``message`` on one line of at most :data:`MAX_MESSAGE_CHARS` characters."""
+    text = " ".join(message.split())
+    if len(text) <= MAX_MESSAGE_CHARS:
+        return text
+    half = (MAX_MESSAGE_CHARS - 5) // 2
+    return f"{text[:half]} ... {text[-half:]}"
+
+
+def _os_error(exc: OSError, advice: str = "") -> UsageError:
+    """A failed read or write (a full disk, a read-only folder) as one line."""
+    where = f"{exc.filename}: " if exc.filename else ""
+    return UsageError(f"{where}{exc.strerror or type(exc).__name__}{advice}")
+
+
+def _run_inputs(model_path: Path) -> tuple[Path, ...]:
+    """The files a command that reads ``model_path`` reads: the zip and its run's ``config.yml``."""
+    run_dir = model_path.parent
+    if run_dir.name == "checkpoints" and not (run_dir / "config.yml").is_file():
+        run_dir = run_dir.parent
+    return model_path, run_dir / "config.yml"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -138,6 +160,8 @@ def cmd_train(args) -> None:
     _check_count(args.seed, "--seed", MAX_SEED, low=0)
     _check_count(args.checkpoint_every, "--checkpoint-every", 10**12)
     _check_output_dir(args.runs, "--log-folder")
+    if args.tensorboard_log is not None:
+        _check_output_dir(args.tensorboard_log, "--tensorboard-log")
     overrides = parse_overrides(args.hyperparams, "--hyperparams")
     env_overrides = parse_overrides(args.env_kwargs, "--env-kwargs")
     if env_overrides:
@@ -147,6 +171,7 @@ def cmd_train(args) -> None:
     if args.steps is not None:
         _check_count(args.steps, "--n-timesteps", 10**12)
         config.n_timesteps = args.steps
+    _check_output_dir(Path(args.runs) / task / f"{args.algo}_seed{args.seed}", "the run directory")
     try:
         run_dir = train(
             config,
@@ -159,15 +184,32 @@ def cmd_train(args) -> None:
         )
     except (FileExistsError, FileNotFoundError) as exc:
         raise UsageError(str(exc)) from None
-    print(f"saved {run_dir / 'model.zip'}")
+    except OSError as exc:  # a full disk, a folder that cannot be written: the checkpoints so far are kept
+        raise _os_error(exc, "; the run keeps its newest checkpoint: fix this, then pass --resume") from None
+    _say(f"saved {run_dir / 'model.zip'}")
+
+
+def _default_eval_name(changes: dict) -> str:
+    """``eval.json``, or ``eval_<key><value>...json`` for ``--env-kwargs`` (shortened with a digest
+    to fit one file name)."""
+    import hashlib
+
+    from sb3_hepn.run.run_files import MAX_NAME_BYTES
+
+    name = re.sub(r"[^A-Za-z0-9_.-]", "-", "eval" + "".join(f"_{k}{v}" for k, v in sorted(changes.items())))
+    if len(name) + len(".json") > MAX_NAME_BYTES:
+        name = f"{name[:200]}_{hashlib.sha256(name.encode()).hexdigest()[:16]}"
+    return name + ".json"
 
 
 def cmd_eval(args) -> None:
     import torch
 
+    from envs import make_parallel_env
     from sb3_hepn.common.evaluation import evaluate, write_json
     from sb3_hepn.run.config import parse_overrides
     from sb3_hepn.run.models import load_model, with_env_kwargs
+    from sb3_hepn.run.run_files import check_output
 
     torch.set_num_threads(1)  # batches of N rows: extra threads only add synchronisation
     model_path = Path(args.model)
@@ -175,13 +217,26 @@ def cmd_eval(args) -> None:
         raise UsageError(f"{model_path}: model not found")
     _check_count(args.episodes, "--episodes", MAX_EPISODES)
     _check_count(args.seed, "--seed", MAX_SEED - args.episodes, low=0)
-    _check_output_file(args.gif, "--gif")
-    _check_output_file(args.out, "--out")
     changes = parse_overrides(args.env_kwargs, "--env-kwargs")
+    # every output is checked before the work, the default one too
+    inputs = _run_inputs(model_path)
+    out = Path(args.out) if args.out else model_path.parent / _default_eval_name(changes)
+    check_output(out, "--out", "json", inputs)
+    if args.gif is not None:
+        check_output(args.gif, "--gif", "gif", inputs)
+        if _same_output(args.gif, out):
+            raise UsageError(f"--gif {args.gif}: the same file as --out")
     model, run = load_model(model_path, safe=args.safe)
     env_kwargs = run.get("env_kwargs")
     if changes:  # the same weights on another team size or start region (zero-shot transfer)
         model, env_kwargs = with_env_kwargs(model, run, changes, model_path.parent)
+    env = make_parallel_env(run["task"], **(env_kwargs or {}))
+    if args.gif is not None and env.max_cycles > MAX_GIF_FRAMES:
+        raise UsageError(
+            f"--gif records at most {MAX_GIF_FRAMES:,} frames, and an episode has up to "
+            f"{env.max_cycles:,} steps: pass --env-kwargs max_cycles:{MAX_GIF_FRAMES} or drop --gif"
+        )
+    _say(f"evaluating {args.episodes} episodes of up to {env.max_cycles} steps, {env.n_agents} agents")
     summary = evaluate(
         model,
         run["task"],
@@ -192,23 +247,26 @@ def cmd_eval(args) -> None:
         gif=args.gif,
     )
     summary.update(model=str(model_path), algo=run["algo"], safe=args.safe, env_kwargs=env_kwargs)
-    default_name = "eval" + "".join(f"_{key}{value}" for key, value in sorted(changes.items())) + ".json"
-    out = Path(args.out) if args.out else model_path.parent / re.sub(r"[^A-Za-z0-9_.-]", "-", default_name)
     write_json(summary, out)
     for key, value in summary.items():
-        print(f"{key:>32}: {value}")
-    print(f"wrote {out}")
+        _say(f"{key:>32}: {value}")
+    _say(f"wrote {out}")
+
+
+def _same_output(a: str | Path, b: str | Path) -> bool:
+    return Path(a).absolute().resolve() == Path(b).absolute().resolve()
 
 
 def cmd_export(args) -> None:
     from sb3_hepn.deploy.onnx_export import check_onnx, export_actor_onnx, export_gcs_onnx, optional_import
     from sb3_hepn.policies.gcs import GCSPolicy
     from sb3_hepn.run.models import load_model
+    from sb3_hepn.run.run_files import check_output
 
     model_path = Path(args.model)
     if not model_path.is_file():
         raise UsageError(f"{model_path}: model not found")
-    _check_output_file(args.onnx, "--onnx")
+    check_output(args.onnx, "--onnx", "onnx", _run_inputs(model_path))
     try:  # before any work: export writes with onnx and checks with onnxruntime
         for module in ("onnx", "onnxruntime"):
             optional_import(module, "export")
@@ -222,18 +280,50 @@ def cmd_export(args) -> None:
         path = export_actor_onnx(model, args.onnx)
     # real observation rows of the run's task, in whole teams
     error = check_onnx(path, model.policy, n=16 * (team_size or 4), task=run["task"], env_kwargs=run["env_kwargs"])
-    print(f"wrote {path} (onnxruntime matches torch on real rows: max abs error {error:.2e})")
+    _say(f"wrote {path} (onnxruntime matches torch on real rows: max abs error {error:.2e})")
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "export": cmd_export}
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sb3_hepn.run.config import ConfigError
-
-    args = _parser().parse_args(argv)
+    """Run a command: 0 on success; a bad command line, config or file is one line on stderr and
+    exit status 2; Ctrl-C (at any moment, start-up included) is 130; a closed output pipe
+    (``| head``) is not an error: the command finishes its work quietly."""
     try:
-        {"train": cmd_train, "eval": cmd_eval, "export": cmd_export}[args.command](args)
-    except (ConfigError, UsageError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return _run(argv)
     except KeyboardInterrupt:
         return 130
+
+
+def _run(argv: list[str] | None) -> int:
+    from sb3_hepn.run.config import ConfigError
+
+    try:
+        args = _parser().parse_args(argv)
+        COMMANDS[args.command](args)
+    except (ConfigError, UsageError) as exc:
+        print(f"error: {_short(str(exc))}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 141
+    except OSError as exc:  # a read or write that failed outside the commands' own checks
+        print(f"error: {_short(str(_os_error(exc)))}", file=sys.stderr)
+        return 2
     return 0
+
+
+def _say(text: str) -> None:
+    """Print a line of a command's report; if stdout is a closed pipe (``| head``), go on quietly:
+    the command's files are its output, and they are still written."""
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        _quiet_stdout()
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so that the interpreter's final flush into a closed pipe says nothing."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())

@@ -8,6 +8,7 @@ structure, declared sizes and tensor shapes are checked before any tensor is rea
 from __future__ import annotations
 
 import copy
+import json
 import re
 import tempfile
 import zipfile
@@ -15,6 +16,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch as th
 from stable_baselines3.common.save_util import recursive_getattr
 
@@ -22,10 +24,20 @@ from envs.scripted import make_expert
 from sb3_hepn.common.vec_env import make_vec_env
 from sb3_hepn.run.algos import ALGOS
 from sb3_hepn.run.config import ConfigError, RunConfig, env_id, read_run_config, validate_env_kwargs, validate_section
-from sb3_hepn.run.run_files import MANIFEST, checkpoints, config_errors, read_manifest, sha256
+from sb3_hepn.run.run_files import (
+    IDENTITY_MEMBER,
+    MANIFEST,
+    checkpoints,
+    config_errors,
+    read_identity,
+    read_manifest,
+    sha256,
+)
 
-#: the members of an SB3 zip besides the ``<name>.pth`` of ``_get_torch_save_params``
-ZIP_EXTRAS = ("data", "pytorch_variables.pth", "_stable_baselines3_version", "system_info.txt")
+#: the members of an SB3 zip besides the ``<name>.pth`` of ``_get_torch_save_params`` (and the run's identity)
+ZIP_EXTRAS = ("data", "pytorch_variables.pth", "_stable_baselines3_version", "system_info.txt", IDENTITY_MEMBER)
+#: the most bytes of a zip's ``data`` member read (as JSON text, never unpickled) to check an old zip's spaces
+MAX_DATA_BYTES = 16_000_000
 #: a zip may declare at most this many times its size on disk (deflate bombs declare thousands)
 MAX_EXPANSION = 20
 
@@ -70,6 +82,7 @@ def load_model(model_path: str | Path, safe: bool = False, device: str = "cpu") 
         task, algo = run["task"], run.get("algo")
         if algo not in ALGOS:
             raise ConfigError(f"{where}: unknown algo {algo!r}")
+    check_model_identity(model_path, run, where)
     if not safe:
         return load_trusted_zip(model_path, ALGOS[algo].algorithm, device=device), run
     with config_errors(where, "cannot build the model it describes"):
@@ -78,6 +91,71 @@ def load_model(model_path: str | Path, safe: bool = False, device: str = "cpu") 
         )
     set_parameters_safely(model, model_path, device=device)
     return model, run
+
+
+def check_model_identity(model_path: Path, run: dict[str, Any], where: Path) -> None:
+    """Refuse a model zip that is not the model of the run ``where`` describes.
+
+    A zip a run wrote records its task, method and env arguments (``sb3_hepn.json``); each must
+    be the run's. A zip without them (saved by ``model.save``, or by an older version) must at
+    least have the run's policy class and observation space (shape, and bounds where it declares
+    them), read from its ``data`` as JSON text, never unpickled.
+
+    :raises ConfigError: one line naming both
+    """
+    identity = read_identity(model_path)
+    wanted = {"task": run["task"], "algo": run.get("algo"), "env_kwargs": run.get("env_kwargs") or {}}
+    wanted = json.loads(json.dumps(wanted))
+    if identity is not None:
+        differ = [key for key in wanted if identity.get(key) != wanted[key]]
+        if differ:
+            raise ConfigError(
+                f"{model_path}: a model of {identity.get('task')}/{identity.get('algo')} "
+                f"(env_kwargs {identity.get('env_kwargs')}), but {where} is a run of {wanted['task']}/{wanted['algo']} "
+                f"(env_kwargs {wanted['env_kwargs']}): they differ in {', '.join(differ)}"
+            )
+        return
+    _check_saved_spaces(model_path, run, where)
+
+
+def _space_numbers(text: Any) -> np.ndarray | None:
+    """The numbers of a space bound as SB3 writes it (``str`` of an array), ``None`` if summarised."""
+    if not isinstance(text, str) or "..." in text:
+        return None
+    return np.array([float(t) for t in re.findall(r"[-+]?(?:inf|nan|\d+\.?\d*(?:e[-+]?\d+)?)", text)])
+
+
+def _check_saved_spaces(model_path: Path, run: dict[str, Any], where: Path) -> None:
+    """An old zip's policy class and observation space are the run's (see :func:`check_model_identity`)."""
+    with config_errors(model_path, "not a readable zip file"), zipfile.ZipFile(model_path) as archive:
+        if "data" not in archive.namelist() or archive.getinfo("data").file_size > MAX_DATA_BYTES:
+            return  # a tensors-only zip: the safe loader's shape checks are all there is to compare
+        data = json.loads(archive.read("data"))
+    task, algo = run["task"], run.get("algo")
+    policy = re.search(r"<function (\w+)\.__init__", str((data.get("policy_class") or {}).get("__init__", "")))
+    wanted_policy = ALGOS[algo].policy_class
+    if policy is not None and policy.group(1) not in {c.__name__ for c in wanted_policy.__mro__}:
+        raise ConfigError(
+            f"{model_path}: a {policy.group(1)} model, but {where} is a run of {algo} ({wanted_policy.__name__})"
+        )
+    saved = data.get("observation_space") or {}
+    with config_errors(where, "cannot build the env it describes"):
+        space = make_vec_env(task, 1, run.get("env_kwargs") or {}).observation_space
+    shape = re.findall(r"\d+", str(saved.get("_shape", "")))
+    if shape and tuple(int(n) for n in shape) != space.shape:
+        raise ConfigError(
+            f"{model_path}: observations of shape ({', '.join(shape)}), but {where} describes "
+            f"{task} rows of shape {space.shape}: the model of another task or team size"
+        )
+    for bound, expected in (("low", space.low), ("high", space.high)):
+        numbers = _space_numbers(saved.get(bound))
+        if numbers is None or numbers.shape != expected.shape or np.all(np.isinf(numbers)):
+            continue  # summarised, or unbounded (0.1.0 declared no bounds)
+        if not np.allclose(numbers, expected, rtol=1e-5, atol=1e-6, equal_nan=True):
+            raise ConfigError(
+                f"{model_path}: its observation bounds are not those of the {task} env "
+                f"{where} describes: the model of another task or env"
+            )
 
 
 def _run_section(run: dict[str, Any], where: Path) -> dict[str, Any]:

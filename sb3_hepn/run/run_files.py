@@ -5,8 +5,12 @@
   ``checkpoints/manifest.json``: the sha256 of every checkpoint this run wrote;
 - ``.lock``: locked (``fcntl.flock``) by the training that uses the directory, holding its pid.
 
-Every file is written to a temporary name, fsynced and renamed, so a crash never leaves one
-half-written.
+Every model zip a run writes records what it is in its member ``sb3_hepn.json`` (task, method,
+policy, env arguments, observation size: :func:`model_identity`), which every loader checks
+against the run it is asked to run.
+
+Every file is written to a temporary name, fsynced and renamed
+(:func:`sb3_hepn.common.files.atomic_write`), so a crash never leaves one half-written.
 """
 
 from __future__ import annotations
@@ -17,12 +21,14 @@ import hashlib
 import json
 import os
 import re
-from collections.abc import Callable, Iterator
+import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from sb3_hepn.common.files import TMP_PREFIX, atomic_write, write_text
 from sb3_hepn.run.config import ConfigError, RunConfig, read_yaml
 
 CHECKPOINT_PATTERN = re.compile(r"ckpt_(\d+)\.zip$")
@@ -30,8 +36,12 @@ CHECKPOINT_PATTERN = re.compile(r"ckpt_(\d+)\.zip$")
 MANIFEST = "manifest.json"
 #: the lock file of a run directory
 LOCK_FILE = ".lock"
-#: name prefix of the temporary files of atomic writes
-TMP_PREFIX = ".tmp_"
+
+
+#: the zip member in which a run's model records what it is
+IDENTITY_MEMBER = "sb3_hepn.json"
+#: the most bytes an identity member may hold
+MAX_IDENTITY_BYTES = 64_000
 
 
 def run_directory(root: str | Path, task: str, algo: str, seed: int) -> Path:
@@ -63,32 +73,6 @@ def config_errors(where: str | Path, what: str) -> Iterator[None]:
         raise
     except Exception as exc:
         raise ConfigError(f"{where}: {what} ({one_line(exc)})") from None
-
-
-def atomic_write(path: Path, write: Callable[[Path], Any], before_rename: Callable[[Path], Any] | None = None) -> Path:
-    """Write ``path`` with ``write(tmp)`` on a temporary file beside it, fsync it, then rename it.
-
-    :param path: the file to (re)place
-    :param write: writes the temporary file it is given
-    :param before_rename: called with the complete temporary file just before the rename
-    :return: ``path``
-    """
-    tmp = path.with_name(f"{TMP_PREFIX}{os.getpid()}_{path.name}")
-    try:
-        write(tmp)
-        with tmp.open("rb") as file:
-            os.fsync(file.fileno())
-        if before_rename is not None:
-            before_rename(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
-def _write_text(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (:func:`atomic_write`)."""
-    return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def sha256(path: Path) -> str:
@@ -139,6 +123,100 @@ def remove_temporaries(*directories: Path) -> None:
             path.unlink(missing_ok=True)
 
 
+# ---------------------------------------------------------------------- the state of a run directory
+#: the files a run writes in its directory, besides ``checkpoints/`` and ``tb/``
+RUN_FILES = ("config.yml", "returns.csv", "model.zip", "learning_curve.png", LOCK_FILE)
+
+
+def run_state(run_dir: Path) -> str:
+    """What a run directory holds, which decides what ``train`` may do with it.
+
+    :return: ``"new"`` (no run file), ``"resumable"`` (a checkpoint), ``"started"`` (a run that
+        stopped before its first checkpoint: a config, returns or logs, but no weights) or
+        ``"finished"`` (a ``model.zip``, but no checkpoint to resume from)
+    """
+    if latest_checkpoint(run_dir / "checkpoints") is not None:
+        return "resumable"
+    if (run_dir / "model.zip").exists():
+        return "finished"
+    written = [name for name in RUN_FILES if name != LOCK_FILE and (run_dir / name).exists()]
+    return "started" if written or (run_dir / "tb").exists() else "new"
+
+
+# ---------------------------------------------------------------------- what a command may write
+#: the longest name of one path component (most file systems)
+MAX_NAME_BYTES = 255
+#: how each kind of output starts: an existing file that does not is not replaced
+OUTPUT_SIGNATURES = {"json": (b"{",), "gif": (b"GIF87a", b"GIF89a"), "onnx": (b"\x08",)}
+
+
+def check_output(path: str | Path, option: str, kind: str, inputs: tuple[Path, ...] = ()) -> Path:
+    """Check, before any work, that a command may write its output ``path``.
+
+    Refused: an output that is one of the command's ``inputs`` (by any name: links included) or a
+    file of a run directory (``config.yml``, ``model.zip``, ``returns.csv``, checkpoints,
+    TensorBoard logs, ...); an existing path that is not a regular file (a folder, ``/dev/full``)
+    or not an output of the same ``kind`` (only an earlier JSON, GIF or ONNX is replaced, atomically);
+    a folder that does not exist or cannot be written; a name longer than :data:`MAX_NAME_BYTES`;
+    a GIF or ONNX path without its extension.
+
+    :param path: the output path
+    :param option: the option that named it, for messages (``--out``)
+    :param kind: ``"json"``, ``"gif"`` or ``"onnx"``
+    :param inputs: the files the command reads
+    :return: the path
+    :raises ConfigError: one line naming the option, the path and the reason
+    """
+    target = Path(path)
+    where = f"{option} {path}"
+    if kind in ("gif", "onnx") and target.suffix.lower() != f".{kind}":
+        raise ConfigError(f"{where}: expected a .{kind} file name")
+    too_long = [part for part in target.parts if len(part.encode()) > MAX_NAME_BYTES]
+    if too_long:
+        raise ConfigError(f"{where}: a name of {len(too_long[0].encode())} bytes, more than {MAX_NAME_BYTES}")
+    folder = target.absolute().parent
+    if not folder.is_dir():
+        raise ConfigError(f"{where}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ConfigError(f"{where}: the folder {folder} cannot be written")
+    for source in inputs:
+        if _same_file(target, Path(source)):
+            raise ConfigError(f"{where}: that is the command's own input {source}; choose another path")
+    run_file = _run_file(target)
+    if run_file is not None:
+        raise ConfigError(f"{where}: {run_file}; choose another path")
+    if target.exists() or target.is_symlink():
+        if not target.is_file() or target.is_symlink():
+            raise ConfigError(f"{where}: exists and is not a regular file")
+        with target.open("rb") as file:
+            head = file.read(8).lstrip()
+        if target.stat().st_size and not head.startswith(OUTPUT_SIGNATURES[kind]):
+            raise ConfigError(f"{where}: exists and is not a {kind} output of this tool: it is not replaced")
+    return target
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """``a`` and ``b`` are one file (one path resolved, or one inode)."""
+    if a.absolute().resolve() == b.absolute().resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _run_file(path: Path) -> str | None:
+    """Why ``path`` is a file of a run directory that no output may replace (``None``: it is not)."""
+    resolved = path.absolute().resolve()
+    for folder in (resolved.parent, *resolved.parent.parents):
+        if (folder / "config.yml").is_file():
+            inside = resolved.relative_to(folder).parts
+            if inside[0] in ("checkpoints", "tb") or (len(inside) == 1 and inside[0] in RUN_FILES):
+                return f"a file of the run {folder} ({'/'.join(inside)})"
+            return None
+    return None
+
+
 # ---------------------------------------------------------------------- config.yml
 def _run_payload(config: RunConfig, seed: int) -> dict[str, Any]:
     """The content of a run's ``config.yml``."""
@@ -158,7 +236,7 @@ def write_config(run_dir: Path, config: RunConfig, seed: int) -> None:
     :param config: the run's config
     :param seed: the run's seed
     """
-    _write_text(run_dir / "config.yml", yaml.safe_dump(_run_payload(config, seed), sort_keys=False))
+    write_text(run_dir / "config.yml", yaml.safe_dump(_run_payload(config, seed), sort_keys=False))
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -216,7 +294,46 @@ def read_manifest(directory: Path) -> dict[str, str]:
     return manifest
 
 
-def save_checkpoint(model: Any, directory: Path) -> Path:
+# ---------------------------------------------------------------------- model zips
+def model_identity(config: RunConfig, observation_size: int) -> dict[str, Any]:
+    """What a run's model is: the task, method, policy and env arguments it trained with, and the
+    length of its observation rows (JSON values: the form in which it is stored and compared)."""
+    identity = {
+        "task": config.task,
+        "algo": config.algo,
+        "policy": config.policy,
+        "env_kwargs": config.env_kwargs,
+        "observation_size": int(observation_size),
+    }
+    return json.loads(json.dumps(identity))
+
+
+def save_model(model: Any, path: Path, identity: dict[str, Any] | None) -> None:
+    """``model.save(path)``, plus the zip member :data:`IDENTITY_MEMBER` holding ``identity``."""
+    model.save(path)
+    if identity is not None:
+        with zipfile.ZipFile(path, "a") as archive:
+            archive.writestr(IDENTITY_MEMBER, json.dumps(identity, sort_keys=True))
+
+
+def read_identity(path: Path) -> dict[str, Any] | None:
+    """The identity a model zip records (``None``: a zip saved without one, e.g. by ``model.save``).
+
+    :raises ConfigError: an identity member that is too large or not a JSON mapping
+    """
+    with config_errors(path, "not a readable zip file"), zipfile.ZipFile(path) as archive:
+        if IDENTITY_MEMBER not in archive.namelist():
+            return None
+        info = archive.getinfo(IDENTITY_MEMBER)
+        if info.file_size > MAX_IDENTITY_BYTES:
+            raise ConfigError(f"{path}: {IDENTITY_MEMBER} declares {info.file_size:,} bytes")
+        identity = json.loads(archive.read(info))
+    if not isinstance(identity, dict):
+        raise ConfigError(f"{path}: {IDENTITY_MEMBER} is not a mapping")
+    return identity
+
+
+def save_checkpoint(model: Any, directory: Path, identity: dict[str, Any] | None = None) -> Path:
     """Save ``directory/ckpt_<num_timesteps>.zip`` atomically and record its sha256 in the manifest.
 
     The manifest is written before the checkpoint takes its name, so every checkpoint under its
@@ -225,6 +342,7 @@ def save_checkpoint(model: Any, directory: Path) -> Path:
 
     :param model: the model, at an update boundary
     :param directory: the checkpoint directory (created if missing)
+    :param identity: what the model is (:func:`model_identity`), recorded in the zip
     :return: the checkpoint's path
     """
     directory.mkdir(parents=True, exist_ok=True)
@@ -234,9 +352,9 @@ def save_checkpoint(model: Any, directory: Path) -> Path:
         return path
 
     def record(tmp: Path) -> None:
-        _write_text(directory / MANIFEST, json.dumps({**manifest, path.name: sha256(tmp)}, indent=1, sort_keys=True))
+        write_text(directory / MANIFEST, json.dumps({**manifest, path.name: sha256(tmp)}, indent=1, sort_keys=True))
 
-    return atomic_write(path, model.save, before_rename=record)
+    return atomic_write(path, lambda tmp: save_model(model, tmp, identity), before_rename=record)
 
 
 def checkpoints(directory: Path) -> list[tuple[int, Path]]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -23,16 +24,19 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from envs.scoring import yardstick
+from sb3_hepn.common.files import atomic_write
 from sb3_hepn.run.config import RunConfig
 from sb3_hepn.run.models import build_model, resume_model
 from sb3_hepn.run.run_files import (
-    atomic_write,
     check_resumed_config,
     latest_checkpoint,
     lock_run_directory,
+    model_identity,
     remove_temporaries,
     run_directory,
+    run_state,
     save_checkpoint,
+    save_model,
     write_config,
 )
 
@@ -102,7 +106,7 @@ class TeamReturnLogger(BaseCallback):
 
 # ---------------------------------------------------------------------- interrupts
 class TrainingInterrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM stopped a training at an update boundary, after saving ``checkpoint``.
+    """SIGINT, SIGTERM or SIGHUP stopped a training at an update boundary, after saving ``checkpoint``.
 
     :param checkpoint: the checkpoint saved at the boundary
     :param signum: the signal
@@ -114,14 +118,15 @@ class TrainingInterrupted(KeyboardInterrupt):
 
 
 class StopRequest:
-    """While active (``with``, in the main thread), SIGINT and SIGTERM ask training to stop.
+    """While active (``with``, in the main thread), SIGINT, SIGTERM and SIGHUP (a closed terminal)
+    ask training to stop.
 
     The first signal sets :attr:`signum`, and training stops at the next update boundary (see
     :class:`PeriodicCheckpoint`); a second one raises ``KeyboardInterrupt`` at once. The previous
     handlers are restored on exit.
     """
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
     def __init__(self) -> None:
         self.signum: int | None = None
@@ -155,11 +160,15 @@ class PeriodicCheckpoint(BaseCallback):
     :param directory: the checkpoint directory
     :param every: agent-steps between checkpoints
     :param stop: the signals that stop the training (``None``: none)
+    :param identity: what the model is, recorded in each checkpoint
+        (:func:`~sb3_hepn.run.run_files.model_identity`)
     """
 
-    def __init__(self, directory: Path, every: int, stop: StopRequest | None = None) -> None:
+    def __init__(
+        self, directory: Path, every: int, stop: StopRequest | None = None, identity: dict[str, Any] | None = None
+    ) -> None:
         super().__init__()
-        self.directory, self.every, self.stop = directory, max(1, int(every)), stop
+        self.directory, self.every, self.stop, self.identity = directory, max(1, int(every)), stop, identity
         self._last = 0
 
     def _on_training_start(self) -> None:
@@ -168,7 +177,7 @@ class PeriodicCheckpoint(BaseCallback):
     def _on_rollout_start(self) -> None:
         signum = None if self.stop is None else self.stop.signum
         if signum is not None or self.num_timesteps - self._last >= self.every:
-            path = save_checkpoint(self.model, self.directory)
+            path = save_checkpoint(self.model, self.directory, self.identity)
             self._last = self.num_timesteps
             if signum is not None:
                 raise TrainingInterrupted(path, signum)
@@ -236,12 +245,14 @@ def train(
 ) -> Path:
     """Train (or resume) the run of ``config`` and return its directory.
 
-    The run directory is locked for the whole training. SIGINT (Ctrl-C) or SIGTERM stops the
+    The run directory is locked for the whole training. SIGINT (Ctrl-C), SIGTERM or SIGHUP stops the
     training at the next update boundary, saves a checkpoint there and raises
     :class:`TrainingInterrupted` (a ``KeyboardInterrupt``); a second signal stops at once without
     one. ``resume=True`` continues from the newest readable checkpoint this run wrote (weights,
     optimizers, ValueNorm, step counter and schedules), drops the ``returns.csv`` rows after it,
-    and accepts a config that differs from the run's in ``n_timesteps`` only.
+    and accepts a config that differs from the run's in ``n_timesteps`` only; a run that stopped
+    before its first checkpoint starts again from step 0. Every model zip records what it is
+    (:func:`~sb3_hepn.run.run_files.model_identity`).
 
     :param config: the validated config
     :param seed: the run's seed
@@ -259,24 +270,30 @@ def train(
     ckpt_dir = run_dir / "checkpoints"
     csv_path = run_dir / "returns.csv"
     if resume and not run_dir.is_dir():
-        raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to resume from")
+        raise FileNotFoundError(f"{run_dir}: no run to resume; train without --resume")
+    if run_dir.is_dir():  # refuse before the lock, which would leave its file behind; checked again under it
+        _check_state(run_dir, run_state(run_dir), resume)
     with lock_run_directory(run_dir):
-        if not resume and (csv_path.exists() or latest_checkpoint(ckpt_dir) is not None):
-            raise FileExistsError(f"{run_dir}: run exists; pass --resume to continue it or remove the directory")
+        state = run_state(run_dir)
+        _check_state(run_dir, state, resume)
         ckpt_dir.mkdir(exist_ok=True)
         remove_temporaries(run_dir, ckpt_dir)
         tensorboard_log = str(run_dir / "tb" if tensorboard_log is None else tensorboard_log)
-        if resume:
+        if resume and (run_dir / "config.yml").is_file():
             check_resumed_config(run_dir, config, seed)
+        if state == "resumable":
             model = resume_model(ckpt_dir, config, seed, tensorboard_log=tensorboard_log, verbose=verbose)
-            TeamReturnLogger.truncate(csv_path, model.num_timesteps)
         else:
+            if state == "started":
+                print(f"{run_dir}: no checkpoint yet: the run starts again from step 0")
             model = build_model(config, seed, tensorboard_log=tensorboard_log, verbose=verbose)
+        TeamReturnLogger.truncate(csv_path, model.num_timesteps)
         write_config(run_dir, config, seed)
+        identity = model_identity(config, model.observation_space.shape[0])
         every = checkpoint_every or max(config.n_timesteps // 10, 1)
         returns = TeamReturnLogger(csv_path, model.env.n_agents)
         stop = StopRequest()
-        callbacks = CallbackList([returns, PeriodicCheckpoint(ckpt_dir, every, stop)])
+        callbacks = CallbackList([returns, PeriodicCheckpoint(ckpt_dir, every, stop, identity)])
         remaining = config.n_timesteps - model.num_timesteps
         try:
             with stop:
@@ -284,26 +301,61 @@ def train(
                     model.learn(
                         remaining,
                         callback=callbacks,
-                        reset_num_timesteps=not resume,
+                        reset_num_timesteps=state != "resumable",
                         tb_log_name="tb",
                         progress_bar=progress_bar,
                     )
-                save_checkpoint(model, ckpt_dir)  # before model.zip: a kill in between loses nothing
-                atomic_write(run_dir / "model.zip", model.save)
+                save_checkpoint(model, ckpt_dir, identity)  # before model.zip: a kill in between loses nothing
+                atomic_write(run_dir / "model.zip", lambda tmp: save_model(model, tmp, identity))
         except TrainingInterrupted as exc:
             print(f"\ninterrupted: saved {exc.checkpoint}; continue with --resume")
             raise
         except KeyboardInterrupt:
             newest = latest_checkpoint(ckpt_dir)
-            print(f"\ninterrupted: no checkpoint saved; --resume continues from {newest or 'nothing yet'}")
+            print(f"\ninterrupted: no checkpoint saved; --resume continues from {newest or 'step 0'}")
             raise
         finally:
-            returns.close()
-            title = f"{config.task} / {config.algo} / seed {seed}"
-            plot_learning_curve(
-                csv_path,
-                run_dir / "learning_curve.png",
-                title,
-                yardstick(config.task, config.env_kwargs, list(range(10))),
-            )
+            _finish_logs(returns, csv_path, run_dir, config, seed)
     return run_dir
+
+
+def _check_state(run_dir: Path, state: str, resume: bool) -> None:
+    """Refuse what ``train`` may not do with a run directory in ``state``, naming the way forward.
+
+    :raises FileExistsError: training anew over a run's files
+    :raises FileNotFoundError: resuming what holds no run, or a finished run without checkpoints
+    """
+    finished = (
+        f"{run_dir}: a finished run (model.zip) with no checkpoint to resume from: train into another "
+        "--log-folder or --seed, or move model.zip away to train this run again"
+    )
+    if state == "finished":
+        raise (FileNotFoundError if resume else FileExistsError)(finished)
+    if resume:
+        if state == "new":
+            raise FileNotFoundError(f"{run_dir}: no run to resume; train without --resume")
+        return
+    if state == "resumable":
+        newest = latest_checkpoint(run_dir / "checkpoints")
+        raise FileExistsError(
+            f"{run_dir}: run exists (newest checkpoint {newest.name}); pass --resume to continue "
+            "it, or remove the directory"
+        )
+    if state == "started":
+        raise FileExistsError(
+            f"{run_dir}: a run that stopped before its first checkpoint (nothing to resume): pass "
+            "--resume to start it again from step 0, or remove the directory"
+        )
+
+
+def _finish_logs(returns: TeamReturnLogger, csv_path: Path, run_dir: Path, config: RunConfig, seed: int) -> None:
+    """Close the episode log and draw the learning curve, even after a failure; a failure here
+    (a full disk) is one warning line, so that it never hides the error that stopped the run."""
+    try:
+        returns.close()
+        title = f"{config.task} / {config.algo} / seed {seed}"
+        plot_learning_curve(
+            csv_path, run_dir / "learning_curve.png", title, yardstick(config.task, config.env_kwargs, list(range(10)))
+        )
+    except OSError as exc:
+        print(f"warning: {run_dir}: could not write the learning curve ({exc.strerror or exc})", file=sys.stderr)
