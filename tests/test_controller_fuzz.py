@@ -110,10 +110,15 @@ def _mutated(kind: str, ctrl: Controller, rng: np.random.Generator) -> tuple[dic
         flat[rng.integers(0, flat.size, rng.integers(1, 4))] = rng.choice([np.nan, np.inf, -np.inf])
         state[key] = flat.reshape(value.shape)
         return state, key, False
-    if kind == "huge":  # up to 1e300: beyond max_abs_state refused, below it in-box commands or refused by the env
+    if kind == "huge":  # up to 1e300: commands exactly within the limits (positions: max_position), else refused
         scale = 10.0 ** (rng.uniform(0, 6.5) if rng.random() < 0.5 else rng.uniform(6, 300))
         state[key] = value * scale + np.sign(rng.normal(size=value.shape)) * scale
-        return state, key, bool(np.abs(state[key]).max() <= ctrl.max_abs_state)
+        big = np.abs(state[key])
+        if key.endswith("_positions"):
+            inside = big.max() <= ctrl.max_position and np.linalg.norm(state[key], axis=-1).max() <= ctrl.max_position
+        else:
+            inside = big.max() <= ctrl.max_abs_state
+        return state, key, bool(inside)
     if kind == "entity":
         if _task(ctrl) == "rendezvous":
             key = str(rng.choice(["prey_position", "prey_velocity", "pool_positions", "obstacle_positions"]))
@@ -157,7 +162,10 @@ def test_every_state_gives_an_error_naming_the_argument_or_commands_in_the_box(c
     for case in range(CASES):
         ctrl = list(controllers.values())[case % len(controllers)]
         kwargs, name, may_succeed = _mutated(kind, ctrl, rng)
-        answered += _act(ctrl, kwargs, name, may_succeed, deterministic=bool(case % 3))
+        came = _act(ctrl, kwargs, name, may_succeed, deterministic=bool(case % 3))
+        if kind == "huge":  # within the stated limits, always commands
+            assert came == may_succeed, (name, np.abs(np.asarray(kwargs[name], dtype=float)).max())
+        answered += came
     if kind == "good":
         assert answered == CASES
     if kind == "huge":

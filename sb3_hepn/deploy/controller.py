@@ -34,7 +34,14 @@ import numpy as np
 
 from envs import TASKS, make_parallel_env
 from envs.validation import MAGNITUDE_LIMIT
-from sb3_hepn.deploy.onnx_export import META_PREFIX, as_policy, onnx_session, torch_actor
+from sb3_hepn.deploy.onnx_export import (
+    META_PREFIX,
+    as_policy,
+    describe_layout,
+    layout_from_meta,
+    onnx_session,
+    torch_actor,
+)
 
 __all__ = ["Controller"]
 
@@ -78,6 +85,20 @@ def _real_array(name: str, value: Any, max_abs: float = math.inf) -> np.ndarray:
     return array
 
 
+def _meta_json(path: str | Path, meta: dict[str, str], key: str, kind: type) -> Any:
+    """The JSON value of ``sb3_hepn.<key>``, of type ``kind``.
+
+    :raises ValueError: malformed JSON or another type (one line naming the file and the key)
+    """
+    try:
+        value = json.loads(meta[key])
+    except ValueError:
+        value = None
+    if not isinstance(value, kind) or isinstance(value, bool):
+        raise ValueError(f"{path}: malformed metadata sb3_hepn.{key}: {meta[key][:80]!r}")
+    return value
+
+
 class Controller:
     """Velocity commands for a swarm of robots from a trained (decentralised) actor.
 
@@ -96,9 +117,18 @@ class Controller:
     commands), and pass the headings once when the robots start at rest if you know them.
 
     **Safety.** :meth:`act` never returns a command that is not finite or outside the action
-    box: it rejects ``None``, complex, non-numeric, wrongly shaped or non-finite inputs and state
-    values beyond :attr:`max_abs_state` (``ValueError`` naming the argument), and raises
-    ``ValueError`` naming ``policy`` if the actor's output is not finite.
+    box: it rejects ``None``, complex, non-numeric, wrongly shaped or non-finite inputs
+    (``ValueError`` naming the argument), and raises ``ValueError`` naming ``policy`` if the
+    actor's output is not finite.
+
+    **Limits.** Every position (robots, prey, pools, obstacles) must have norm at most
+    :attr:`max_position`, the env's start bound ``R = spawn_radius + max_cycles * dt * |v_max|``
+    (``1 + 200 * 0.1 * sqrt(2) = 29.28`` with the default arguments): the farthest a robot gets
+    from the origin in a training episode. Beyond it ``act`` raises a ``ValueError`` that names
+    the argument and states ``R``; a larger ``spawn_radius`` or ``max_cycles`` in the env's
+    arguments widens it (neither changes an observation). Velocities and headings may have any
+    magnitude up to :attr:`max_abs_state` (1e6); velocities are clipped to the action box, as
+    the env does.
 
     :param policy: a :class:`~sb3_hepn.HEPNPPO` model, its
         :class:`~sb3_hepn.policies.base.MAPPOPolicy`, or a function ``local rows (B, D) float32 ->
@@ -113,9 +143,12 @@ class Controller:
     :raises ValueError: a ``log_std`` that is not finite, or neither one value nor one per action axis
     """
 
-    #: the largest magnitude of a state value (positions, velocities): the envs' own limit on any
-    #: finite argument; beyond it a measurement is no physical state
+    #: the largest magnitude of a velocity or heading value: the envs' own limit on any finite
+    #: argument; beyond it a measurement is no physical state. Positions have the tighter
+    #: :attr:`max_position`
     max_abs_state = MAGNITUDE_LIMIT
+    #: the largest norm of a position (set per instance: the env's ``start_bound``)
+    max_position: float
 
     def __init__(
         self,
@@ -131,6 +164,7 @@ class Controller:
         self.low = np.asarray(space.low, dtype=np.float32)
         self.high = np.asarray(space.high, dtype=np.float32)
         self.n_agents = len(self.env.possible_agents)
+        self.max_position = float(self.env.start_bound)
         if callable(policy) and not hasattr(policy, "actor") and not hasattr(policy, "policy"):
             self.policy = None
             self._actor = policy
@@ -182,6 +216,8 @@ class Controller:
             unpickles the zip (only for files you trust)
         :param kwargs: the remaining arguments of :class:`Controller`
         :raises ConfigError: (a ``ValueError``) a malformed zip or run config, in one line
+        :raises ValueError: a ``task`` other than the one of ``config.yml``, or an env whose
+            observation layout is not the policy's
         """
         from sb3_hepn.ppo import HEPNPPO
         from sb3_hepn.run.config import read_run_config
@@ -199,41 +235,100 @@ class Controller:
             task = config["task"]
             if env_kwargs is None:
                 env_kwargs = config["env_kwargs"]
-        elif env_kwargs is None and config is not None and config["task"] == task:
+        elif config is not None and config["task"] != task:
+            raise ValueError(f"from_model: {zip_path} was trained on {config['task']} (its config.yml), not {task}")
+        elif env_kwargs is None and config is not None:
             env_kwargs = config["env_kwargs"]
         if not safe:
             model = load_trusted_zip(zip_path, HEPNPPO, device=device)
-        return cls(model.policy, cls._make_env(task, env_kwargs), **kwargs)
+        policy, env = as_policy(model), cls._make_env(task, env_kwargs)
+        if policy.layout.actor != env.observation_layout:
+            raise ValueError(
+                f"from_model: {zip_path} holds a policy that reads {describe_layout(policy.layout.actor)}, but {task} "
+                f"with env_kwargs={env_kwargs} observes {describe_layout(env.observation_layout)}"
+            )
+        return cls(policy, env, **kwargs)
 
     @classmethod
     def from_onnx(
-        cls, path: str | Path, task: str, env_kwargs: dict[str, Any] | None = None, **kwargs: Any
+        cls, path: str | Path, task: str | None = None, env_kwargs: dict[str, Any] | None = None, **kwargs: Any
     ) -> Controller:
         """A controller that runs the ONNX actor of :func:`export_actor_onnx` with onnxruntime (no torch).
 
+        The file must be an actor (``export_actor_onnx``) or a GCS team decision
+        (``export_gcs_onnx(part="team")``). A file that records what it is for (written by this
+        version) is refused, with a one-line ``ValueError`` naming both, if it was exported for
+        another task, for another observation layout (slot types and counts, which tell the tasks
+        and the team sizes apart) or, for a GCS team, another team size. A file of an older
+        version records only its row size, and only that is compared.
+
         :param path: the ``.onnx`` file
-        :param task: the task name (one of ``envs.TASKS``)
-        :param env_kwargs: the task's constructor arguments, as in training
+        :param task: the task name (one of ``envs.TASKS``); default: the one the file records
+        :param env_kwargs: the task's constructor arguments, as in training; default: those the
+            file records if it records this task (else the task's defaults)
         :param kwargs: the remaining arguments of :class:`Controller`
+        :raises ValueError: a file that cannot be read or opened (missing, truncated, corrupt: one
+            line naming it), that is not an actor graph, or that was exported for another task or layout
         """
-        session = onnx_session(path)
-        meta = session.get_modelmeta().custom_metadata_map
+        session = onnx_session(path)  # any failure to open it: a ValueError naming it
+        meta = {
+            key[len(META_PREFIX) :]: value
+            for key, value in session.get_modelmeta().custom_metadata_map.items()
+            if key.startswith(META_PREFIX)
+        }
+        if "actor_size" not in meta:  # every version records it; none: not ours, or stripped
+            raise ValueError(f"{path}: no sb3_hepn metadata: not an actor of export_actor_onnx")
+        inputs = [(i.name, i.shape) for i in session.get_inputs()]
+        outputs = [o.name for o in session.get_outputs()]
+        if [name for name, _ in inputs] != ["observation"] or outputs != ["action"] or len(inputs[0][1]) != 2:
+            part = meta.get("part", "?")
+            raise ValueError(f"{path}: a graph of {[n for n, _ in inputs]} -> {outputs} (part {part!r}), not an actor")
+        recorded = meta.get("task")
+        if task is None:
+            if recorded is None:
+                raise ValueError(f"{path}: records no task; pass task= (one of {TASKS})")
+            task = recorded
+        elif recorded is not None and recorded != task:
+            raise ValueError(f"{path}: an actor exported for the {recorded} task, not for {task}")
+        if env_kwargs is None and recorded == task and "env_kwargs" in meta:
+            env_kwargs = _meta_json(path, meta, "env_kwargs", dict)
         env = cls._make_env(task, env_kwargs)
-        width = session.get_inputs()[0].shape[1]
-        size = int(meta.get(META_PREFIX + "actor_size", width if isinstance(width, int) else -1))
-        if size != env.observation_layout.size:
-            raise ValueError(
-                f"{path}: the actor reads rows of {size} values, but {task} with env_kwargs={env_kwargs} "
-                f"has rows of {env.observation_layout.size}: build it with the training env_kwargs"
-            )
-        if "log_std" not in kwargs and META_PREFIX + "log_std" in meta:
-            kwargs["log_std"] = np.asarray(json.loads(meta[META_PREFIX + "log_std"]))
+        layout = env.observation_layout
+        if "layout" in meta:
+            try:
+                exported = layout_from_meta(meta["layout"])
+            except ValueError as exc:
+                raise ValueError(f"{path}: malformed metadata sb3_hepn.layout ({exc})") from None
+            if exported != layout:
+                what = f"{recorded} with " if recorded else ""
+                raise ValueError(
+                    f"{path}: the actor was exported for {what}{describe_layout(exported)}, "
+                    f"but {task} with env_kwargs={env_kwargs} observes {describe_layout(layout)}: "
+                    "build it with the training env_kwargs"
+                )
+        else:  # format 1: only the row size is known
+            size = _meta_json(path, meta, "actor_size", int)
+            if size != layout.size:
+                raise ValueError(
+                    f"{path}: the actor reads rows of {size} values, but {task} with env_kwargs={env_kwargs} "
+                    f"has rows of {layout.size}: build it with the training env_kwargs"
+                )
+        if meta.get("part") == "team" and "team_size" in meta:
+            team = _meta_json(path, meta, "team_size", int)
+            if team != len(env.possible_agents):
+                raise ValueError(
+                    f"{path}: a GCS team decision for teams of {team}, but {task} with env_kwargs={env_kwargs} "
+                    f"has {len(env.possible_agents)} agents"
+                )
+        if "log_std" not in kwargs and "log_std" in meta:
+            kwargs["log_std"] = np.asarray(_meta_json(path, meta, "log_std", list))
 
         def run(rows: np.ndarray) -> np.ndarray:
             return session.run(["action"], {"observation": np.ascontiguousarray(rows, dtype=np.float32)})[0]
 
         controller = cls(run, env, **kwargs)
         controller.session = session
+        controller.metadata = meta
         return controller
 
     @staticmethod
@@ -266,13 +361,34 @@ class Controller:
                 continue
             if key not in accepted:
                 raise ValueError(f"{key}: the {task} task has no such entity (it accepts {list(accepted)})")
-            options[key] = _real_array(key, value, self.max_abs_state)
+            is_position = key.endswith(("_position", "_positions"))
+            options[key] = _real_array(key, value, math.inf if is_position else self.max_abs_state)
+            if is_position:
+                self._check_position(key, options[key])
             if key.startswith("agent_") and options[key].shape != (self.n_agents, 2):
                 raise ValueError(f"{key} must have shape {(self.n_agents, 2)}, got {options[key].shape}")
         for key in self.env.required_state:
             if key not in options:
                 raise ValueError(f"{key}: the {task} task needs it to compute the observations")
         return options
+
+    def _check_position(self, key: str, array: np.ndarray) -> None:
+        """Positions ``(..., 2)`` of norm at most :attr:`max_position` (the env's own test, so that
+        both agree to the last bit); other shapes are left to the env's shape check."""
+        if not array.size or array.shape[-1:] != (2,):
+            return
+        limit = self.max_position
+        largest = float(np.abs(array).max())
+        if largest <= limit:  # no overflow: the norm exactly as env.reset computes it
+            norm = float(np.linalg.norm(array, axis=-1).max())
+            if norm <= limit:
+                return
+        else:  # the message's norm without overflow
+            norm = largest * float(np.linalg.norm(array / largest, axis=-1).max())
+        raise ValueError(
+            f"{key}: a position of norm {norm:.6g} lies beyond the start bound R = {limit:.6g} of this env "
+            "(spawn_radius + max_cycles * dt * |v_max|); a larger spawn_radius or max_cycles widens it"
+        )
 
     def observations(self, agent_positions: np.ndarray, agent_velocities: np.ndarray, **state: Any) -> np.ndarray:
         """The ``(N, layout.size)`` local observation rows of a state (updates the heading memory).
@@ -309,8 +425,9 @@ class Controller:
             ``None``: the remembered ones
         :param deterministic: the mean action (default) or a sample of the Gaussian policy
         :return: finite float32 commands inside the action box
-        :raises ValueError: ``None``, a complex, non-numeric, wrongly shaped or non-finite array or
-            one beyond :attr:`max_abs_state` (the message names it), a missing or foreign entity;
+        :raises ValueError: ``None``, a complex, non-numeric, wrongly shaped or non-finite array, a
+            position of norm beyond :attr:`max_position` or a velocity or heading beyond
+            :attr:`max_abs_state` (the message names it), a missing or foreign entity;
             an actor output that is not ``(N, 2)`` finite real numbers (the message names ``policy``)
         """
         rows = self.observations(

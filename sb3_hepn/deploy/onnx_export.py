@@ -13,14 +13,27 @@ float32, with a dynamic batch axis ``B``. By default the output is the **raw** G
 which may lie outside the action box (the envs clip commands to the box, and so does the
 Controller); ``clip=True`` clamps it to the action space's bounds inside the graph.
 
+**Identity and integrity.** Every file records what it is for in its ``metadata_props``
+(prefixed ``sb3_hepn.``): the observation layout's slot types (``layout``), and, where the
+exporter is told, the ``task``, its ``env_kwargs`` and the ``method``;
+:meth:`Controller.from_onnx <sb3_hepn.Controller.from_onnx>` refuses a file of another task or
+layout. It also records its own sha256 (``sha256``, taken with that value zeroed), so
+:func:`onnx_session` refuses a truncated or damaged file (a one-line ``ValueError``) before
+onnxruntime parses it. An export writes a temporary file beside the target, checks it,
+fsyncs it and renames it over the target: a failed export leaves the old file as it was.
+
 Only numpy and the numpy-only :mod:`envs` are imported at module level (the Controller uses
 :func:`onnx_session` on robots without torch); torch, onnx and onnxruntime where they are used.
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+import io
 import json
+import os
+import re
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -29,12 +42,33 @@ from typing import Any
 
 import numpy as np
 
-from envs import make_parallel_env
+from envs import NODE_TYPES, TASKS, GraphLayout, make_parallel_env
 
-__all__ = ["export_actor_onnx", "check_onnx", "synthetic_observations", "env_observations", "onnx_session"]
+__all__ = [
+    "export_actor_onnx",
+    "export_gcs_onnx",
+    "check_onnx",
+    "synthetic_observations",
+    "env_observations",
+    "onnx_session",
+    "read_onnx",
+]
 
 #: ``metadata_props`` keys written into the exported ONNX model
 META_PREFIX = "sb3_hepn."
+#: the metadata format this version writes (``sb3_hepn.format``); files without it are of
+#: format 1 (no identity, no checksum), read with the checks of their time
+META_FORMAT = 2
+#: the key of the file's own sha256, taken over the file with its 64 hex digits set to ``"0"``
+CHECKSUM_KEY = META_PREFIX + "sha256"
+_PLACEHOLDER = b"0" * 64
+# the serialised StringStringEntryProto of the checksum: key (field 1), value (field 2, 64 bytes)
+_CHECKSUM_ENTRY = re.compile(
+    b"\x0a" + bytes([len(CHECKSUM_KEY)]) + re.escape(CHECKSUM_KEY.encode()) + b"\x12\x40([0-9a-f]{64})"
+)
+# names only a file of format 2 holds (its first two entries: a damaged or truncated one keeps one of
+# them); a tool that rewrites a file on purpose removes both, and the file is read without a checksum
+_FORMAT2_MARKERS = tuple((META_PREFIX + key).encode() for key in ("format", "sha256"))
 
 
 def as_policy(model_or_policy: Any):
@@ -120,16 +154,29 @@ def env_observations(
 
 
 # ---------------------------------------------------------------------- ONNX export
-def export_actor_onnx(model_or_policy: Any, path: str | Path, opset: int = 17, clip: bool = False) -> Path:
+def export_actor_onnx(
+    model_or_policy: Any,
+    path: str | Path,
+    opset: int = 17,
+    clip: bool = False,
+    task: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    method: str | None = None,
+    check: Callable[[Path], Any] | None = None,
+) -> Path:
     """Export the actor of a trained policy to ONNX (the critic and ``log_std`` are not in the graph).
 
     The graph maps ``"observation"`` ``(B, layout.actor.size)`` float32, the actor (local) part
     of the observation rows, to ``"action"`` ``(B, act_dim)`` float32, the mean of the policy
     (its deterministic action). ``B`` is a dynamic axis. Uses torch's TorchScript exporter
-    (``dynamo=False``). The model's ``metadata_props`` record ``sb3_hepn.policy`` (class
-    name), ``sb3_hepn.actor_size``, ``sb3_hepn.action_low`` / ``action_high`` (JSON lists),
-    ``sb3_hepn.log_std`` (for stochastic actions in :class:`Controller`) and
-    ``sb3_hepn.clipped``.
+    (``dynamo=False``). The model's ``metadata_props`` record ``sb3_hepn.format``,
+    ``sb3_hepn.sha256`` (the file's checksum), ``sb3_hepn.policy`` (class name),
+    ``sb3_hepn.actor_size``, ``sb3_hepn.layout`` (the actor layout's ``slot_types`` and
+    ``extra_names``, JSON), ``sb3_hepn.action_low`` / ``action_high`` (JSON lists),
+    ``sb3_hepn.log_std`` (for stochastic actions in :class:`Controller`), ``sb3_hepn.clipped``
+    and, when given, ``sb3_hepn.task``, ``sb3_hepn.env_kwargs`` (JSON) and ``sb3_hepn.method``.
+
+    The file is written atomically (:func:`trace_to_onnx`): a failed export leaves ``path`` as it was.
 
     :param model_or_policy: a :class:`~sb3_hepn.HEPNPPO` model or its
         :class:`~sb3_hepn.policies.base.MAPPOPolicy` (HEPN or MLP)
@@ -137,12 +184,21 @@ def export_actor_onnx(model_or_policy: Any, path: str | Path, opset: int = 17, c
     :param opset: ONNX opset version
     :param clip: clamp the output to the action space's bounds inside the graph. Default
         ``False``: the raw mean, as the torch actor returns it (the envs clip anyway)
+    :param task: the task the policy was trained on (one of ``envs.TASKS``), recorded for
+        :meth:`Controller.from_onnx <sb3_hepn.Controller.from_onnx>`; its env (with
+        ``env_kwargs``) must have the policy's observation layout
+    :param env_kwargs: the task's constructor arguments in training (JSON-serialisable; needs ``task``)
+    :param method: the method's name (a key of :data:`sb3_hepn.run.algos.ALGOS`, e.g. ``"hepn"``)
+    :param check: called with the complete temporary file before it replaces ``path`` (e.g.
+        :func:`check_onnx` on real rows); an exception it raises leaves ``path`` as it was
     :return: the path written
+    :raises ValueError: a ``task``, ``env_kwargs`` or ``method`` that does not fit the policy
     """
     import torch as th
     from torch import nn
 
     policy = as_policy(model_or_policy)
+    identity = identity_meta(policy, task, env_kwargs, method)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     low = np.asarray(policy.action_space.low, dtype=np.float32)
@@ -171,8 +227,98 @@ def export_actor_onnx(model_or_policy: Any, path: str | Path, opset: int = 17, c
         ["action"],
         {"observation": {0: "batch"}, "action": {0: "batch"}},
         opset,
-        {"clipped": clip},
+        {**identity, "clipped": clip},
+        check=check,
     )
+
+
+def describe_layout(layout: GraphLayout) -> str:
+    """A layout in a few words, e.g. ``"3 agent + 1 prey slots"`` (with its extras, if any).
+
+    :param layout: an actor layout (:class:`envs.layout.GraphLayout`)
+    """
+    counts = [f"{layout.slot_types.count(t)} {t}" for t in NODE_TYPES if t in layout.slot_types]
+    text = f"{' + '.join(counts) or 'no'} slots"
+    return text + (f" (extras {list(layout.extra_names)})" if layout.extra_names else "")
+
+
+def layout_meta(layout: GraphLayout) -> str:
+    """``sb3_hepn.layout``: the layout's slot types and extras as JSON (:func:`layout_from_meta` reads it)."""
+    return json.dumps({"slot_types": list(layout.slot_types), "extra_names": list(layout.extra_names)})
+
+
+def layout_from_meta(value: str) -> GraphLayout:
+    """The :class:`~envs.layout.GraphLayout` of ``sb3_hepn.layout``.
+
+    :raises ValueError: malformed JSON or layout
+    """
+    data = json.loads(value)
+    if not isinstance(data, dict) or set(data) != {"slot_types", "extra_names"}:
+        raise ValueError(f"expected slot_types and extra_names, got {value[:80]!r}")
+    if not all(isinstance(v, list) and all(isinstance(s, str) for s in v) for v in data.values()):
+        raise ValueError(f"expected lists of strings, got {value[:80]!r}")
+    return GraphLayout(tuple(data["slot_types"]), tuple(data["extra_names"]))
+
+
+def _json_kwargs(env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``env_kwargs`` without ``render_mode``, as JSON reads it back (numpy scalars and arrays as numbers and lists)."""
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, (np.generic, np.ndarray)):
+            return value.tolist()
+        raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
+
+    kwargs = {k: v for k, v in dict(env_kwargs).items() if k != "render_mode"}
+    try:
+        return json.loads(json.dumps(kwargs, default=plain, allow_nan=False, sort_keys=True))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"env_kwargs: not JSON-serialisable ({exc})") from None
+
+
+def identity_meta(
+    policy: Any, task: str | None, env_kwargs: dict[str, Any] | None, method: str | None
+) -> dict[str, Any]:
+    """The metadata that says what an export is for: ``layout``, and ``task``, ``env_kwargs`` and
+    ``method`` where given, each checked against the policy.
+
+    :param policy: the exported policy
+    :param task: its task (one of ``envs.TASKS``) or ``None``
+    :param env_kwargs: the task's constructor arguments (only with ``task``)
+    :param method: the method (a key of :data:`sb3_hepn.run.algos.ALGOS`) or ``None``
+    :return: the entries for :func:`trace_to_onnx`'s ``meta``
+    :raises ValueError: an unknown task or method, ``env_kwargs`` without a task, an env whose
+        observation layout (or team size, for GCS) is not the policy's, or a method of another policy class
+    """
+    layout = policy.layout.actor
+    meta: dict[str, Any] = {"layout": layout_meta(layout)}
+    if task is None:
+        if env_kwargs is not None:
+            raise ValueError("env_kwargs: recorded only with task=; pass the task too")
+    else:
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        kwargs = _json_kwargs(env_kwargs or {})
+        env = make_parallel_env(task, **kwargs)
+        if env.observation_layout != layout:
+            raise ValueError(
+                f"task: {task} with env_kwargs={kwargs} observes {describe_layout(env.observation_layout)}, "
+                f"but the policy reads {describe_layout(layout)}: pass the training task and env_kwargs"
+            )
+        team = getattr(policy, "team_size", None)
+        if team is not None and team != len(env.possible_agents):
+            raise ValueError(
+                f"env_kwargs: {task} with {kwargs} has {len(env.possible_agents)} agents, GCS teams {team}"
+            )
+        meta.update(task=task, env_kwargs=kwargs)
+    if method is not None:
+        from sb3_hepn.run.algos import ALGOS
+
+        if method not in ALGOS:
+            raise ValueError(f"method must be one of {tuple(ALGOS)}, got {method!r}")
+        if not isinstance(policy, ALGOS[method].policy_class):
+            raise ValueError(f"method: {method} trains a {ALGOS[method].policy}, not a {type(policy).__name__}")
+        meta["method"] = method
+    return meta
 
 
 def trace_to_onnx(
@@ -185,20 +331,33 @@ def trace_to_onnx(
     dynamic_axes: dict[str, dict[int, str]],
     opset: int,
     meta: dict[str, Any],
+    check: Callable[[Path], Any] | None = None,
 ) -> Path:
     """Trace ``graph`` (a module over ``policy``'s networks) to ONNX at ``path`` with TorchScript's
     exporter (``dynamo=False``), in eval mode on the CPU, and record the policy's metadata.
 
-    The ``metadata_props`` hold ``sb3_hepn.policy`` (class name), ``actor_size``, ``action_low`` /
-    ``action_high`` (JSON lists), ``log_std`` (for stochastic actions in the Controller) and every
-    entry of ``meta`` (JSON), all prefixed ``sb3_hepn.``.
+    The ``metadata_props`` hold ``sb3_hepn.format`` and ``sb3_hepn.sha256`` first, then
+    ``policy`` (class name), ``actor_size``, ``action_low`` / ``action_high`` (JSON lists),
+    ``log_std`` (for stochastic actions in the Controller) and every entry of ``meta`` (JSON
+    unless a string), all prefixed ``sb3_hepn.``.
 
+    The file is written atomically: traced in memory, written to a temporary file beside
+    ``path``, read back and checked (its bytes and checksum, onnxruntime opens it with the
+    expected inputs and outputs and runs it on ``inputs``, then ``check``), fsynced and renamed
+    over ``path`` (:func:`sb3_hepn.common.files.atomic_write`). On any error (a full disk
+    included) the temporary file is removed and ``path`` is left as it was.
+
+    :param check: called with the complete temporary file before the rename
     :return: ``path``
     """
     import torch as th
 
-    onnx = optional_import("onnx", "export")
+    from sb3_hepn.common.files import atomic_write
 
+    onnx = optional_import("onnx", "export")
+    optional_import("onnxruntime", "export")  # the written file is checked with it
+
+    buffer = io.BytesIO()
     was_training, device = policy.training, policy.device
     policy.set_training_mode(False)
     try:
@@ -210,7 +369,7 @@ def trace_to_onnx(
             th.onnx.export(
                 graph.to("cpu"),
                 inputs,
-                str(path),
+                buffer,
                 dynamo=False,
                 opset_version=opset,
                 input_names=input_names,
@@ -220,9 +379,11 @@ def trace_to_onnx(
     finally:
         policy.to(device)
         policy.set_training_mode(was_training)
-    model = onnx.load(str(path))
+    model = onnx.load_from_string(buffer.getvalue())
     space = policy.action_space
     props = {
+        "format": str(META_FORMAT),  # first: a truncated file that keeps any entry keeps these two
+        "sha256": _PLACEHOLDER.decode(),
         "policy": type(policy).__name__,
         "actor_size": str(policy.layout.actor.size),
         "action_low": json.dumps(np.asarray(space.low, dtype=float).tolist()),
@@ -230,12 +391,67 @@ def trace_to_onnx(
         "log_std": json.dumps(policy.log_std.detach().cpu().numpy().astype(float).tolist()),
         **{key: value if isinstance(value, str) else json.dumps(value) for key, value in meta.items()},
     }
+    del model.metadata_props[:]
     for key, value in props.items():
         prop = model.metadata_props.add()
         prop.key, prop.value = META_PREFIX + key, value
     onnx.checker.check_model(model)
-    onnx.save(model, str(path))
+    data = _with_checksum(model.SerializeToString())
+    feeds = {name: tensor.detach().cpu().numpy() for name, tensor in zip(input_names, inputs)}
+
+    def before_rename(tmp: Path) -> None:
+        _check_written(tmp, data, feeds, output_names)
+        if check is not None:
+            check(tmp)
+
+    atomic_write(path, lambda tmp: _write_bytes(tmp, data), before_rename)
+    _fsync_directory(path.parent)
     return path
+
+
+def _with_checksum(data: bytes) -> bytes:
+    """``data`` (a serialised model holding the placeholder checksum) with its sha256 in place of the placeholder."""
+    placeholder = b"\x0a" + bytes([len(CHECKSUM_KEY)]) + CHECKSUM_KEY.encode() + b"\x12\x40" + _PLACEHOLDER
+    if data.count(placeholder) != 1:
+        raise RuntimeError("the serialised model does not hold exactly one checksum entry")
+    return data.replace(placeholder, placeholder[:-64] + hashlib.sha256(data).hexdigest().encode())
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` (the one place an export writes the file)."""
+    with path.open("wb") as file:
+        file.write(data)
+
+
+def _fsync_directory(folder: Path) -> None:
+    """fsync a folder, so that a rename in it survives a power loss (a no-op where folders cannot be opened)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _check_written(tmp: Path, data: bytes, feeds: dict[str, np.ndarray], output_names: list[str]) -> None:
+    """The written file holds ``data``, and onnxruntime opens it and runs it on ``feeds``.
+
+    :raises OSError: the file does not hold what was written (a short or failed write)
+    :raises ValueError: onnxruntime refuses it, or its inputs, outputs or results are not as exported
+    """
+    if tmp.read_bytes() != data:
+        raise OSError(f"{tmp}: the written file differs from the model (a short write?)")
+    session = onnx_session(tmp, "export")
+    names = [i.name for i in session.get_inputs()], [o.name for o in session.get_outputs()]
+    if names != (list(feeds), output_names):
+        raise ValueError(f"{tmp}: inputs/outputs {names}, expected {(list(feeds), output_names)}")
+    for out in session.run(output_names, feeds):
+        if not np.isfinite(out).all():
+            raise ValueError(f"{tmp}: the exported graph gives non-finite outputs on zero inputs")
 
 
 def optional_import(module: str, extra: str) -> ModuleType:
@@ -257,14 +473,74 @@ def optional_import(module: str, extra: str) -> ModuleType:
         ) from None
 
 
+# ---------------------------------------------------------------------- reading
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text[:200]}" if text else type(exc).__name__
+
+
+def verify_checksum(data: bytes, where: str | Path) -> bool:
+    """Check the ``sb3_hepn.sha256`` a file records against its bytes.
+
+    :param data: the file's bytes
+    :param where: the file, for messages
+    :return: ``True`` if it has a checksum and it matches; ``False`` if it has none and no other
+        trace of format 2 (a file of format 1, or not written by sb3_hepn)
+    :raises ValueError: a checksum that does not match, or a file of format 2 whose checksum
+        entry is missing or damaged (a truncated or corrupt file)
+    """
+    found = list(_CHECKSUM_ENTRY.finditer(data))
+    if not found:
+        if any(marker in data for marker in _FORMAT2_MARKERS):
+            raise ValueError(
+                f"{where}: corrupt or truncated ONNX file (its sb3_hepn.sha256 entry is damaged or missing)"
+            )
+        return False
+    if len(found) > 1:
+        raise ValueError(f"{where}: corrupt ONNX file ({len(found)} sb3_hepn.sha256 entries)")
+    start, end = found[0].span(1)
+    actual = hashlib.sha256(data[:start] + _PLACEHOLDER + data[end:]).hexdigest()
+    if actual != found[0].group(1).decode():
+        recorded = data[start : start + 12].decode()
+        raise ValueError(f"{where}: corrupt or truncated ONNX file (sha256 {actual[:12]}..., recorded {recorded}...)")
+    return True
+
+
+def read_onnx(path: str | Path) -> bytes:
+    """The bytes of an ONNX file, its checksum verified where it has one (:func:`verify_checksum`).
+
+    :param path: the ``.onnx`` file
+    :raises ValueError: the file cannot be read, is empty, or fails its checksum (one line naming it)
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the ONNX file ({_one_line(exc)})") from None
+    if not data:
+        raise ValueError(f"{path}: empty file, not an ONNX model")
+    verify_checksum(data, path)
+    return data
+
+
 def onnx_session(path: str | Path, extra: str = "deploy"):
-    """An onnxruntime session of ``path`` on one CPU thread (``extra``: the extra named if onnxruntime is missing)."""
+    """An onnxruntime session of ``path`` on one CPU thread (``extra``: the extra named if onnxruntime is missing).
+
+    The file is read once, its checksum verified (:func:`read_onnx`), and the session built from
+    those bytes.
+
+    :raises ValueError: any failure to read or open the file: missing, unreadable, empty, truncated,
+        corrupt, or refused by onnxruntime (one line naming the file)
+    """
     ort = optional_import("onnxruntime", extra)
 
+    data = read_onnx(path)
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     options.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+    try:
+        return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime's InvalidProtobuf, InvalidGraph, Fail, ...: none is a ValueError
+        raise ValueError(f"{path}: onnxruntime cannot open it ({_one_line(exc)})") from None
 
 
 def check_onnx(
@@ -294,6 +570,7 @@ def check_onnx(
         rtol |torch|``; only for very large outputs, whose float32 rounding grows with them)
     :return: the maximum absolute difference
     :raises AssertionError: if the tolerance is exceeded (the message gives the difference)
+    :raises ValueError: the file cannot be opened (:func:`onnx_session`)
     """
     policy = as_policy(policy)
     layout = policy.layout.actor
@@ -325,7 +602,15 @@ def check_onnx(
 
 
 def export_gcs_onnx(
-    model_or_policy: Any, path: str | Path, part: str = "team", opset: int = 17, clip: bool = False
+    model_or_policy: Any,
+    path: str | Path,
+    part: str = "team",
+    opset: int = 17,
+    clip: bool = False,
+    task: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    method: str | None = None,
+    check: Callable[[Path], Any] | None = None,
 ) -> Path:
     """Export a GCS actor to ONNX: the whole team decision, or its two halves.
 
@@ -354,7 +639,13 @@ def export_gcs_onnx(
     :param part: ``"team"``, ``"generator"`` or ``"actor"``
     :param opset: ONNX opset version
     :param clip: clamp the actions to the action box inside the graph (``"team"``, ``"actor"``)
-    :return: the path written
+    :param task: the task, recorded as by :func:`export_actor_onnx` (its env must have the
+        policy's layout and team size)
+    :param env_kwargs: the task's constructor arguments in training (needs ``task``)
+    :param method: the method's name (``"gcs"``)
+    :param check: called with the complete temporary file before it replaces ``path``
+    :return: the path written (atomically, as by :func:`export_actor_onnx`)
+    :raises ValueError: a ``part``, ``task``, ``env_kwargs`` or ``method`` that does not fit the policy
     """
 
     import torch as th
@@ -367,6 +658,7 @@ def export_gcs_onnx(
         raise TypeError(f"export_gcs_onnx exports GCSPolicy actors, got {type(policy).__name__}")
     if part not in ONNX_PARTS:
         raise ValueError(f"part must be one of {ONNX_PARTS}, got {part!r}")
+    identity = identity_meta(policy, task, env_kwargs, method)
     actor, n, size = policy.actor, policy.team_size, policy.layout.actor.size
 
     class Graph(nn.Module):
@@ -400,5 +692,5 @@ def export_gcs_onnx(
         axes["parents"] = {0: "rows"}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"part": part, "team_size": str(n), "max_depth": str(policy.max_depth), "clipped": clip}
-    return trace_to_onnx(policy, Graph(), inputs, path, names, outputs, axes, opset, meta)
+    meta = {**identity, "part": part, "team_size": str(n), "max_depth": str(policy.max_depth), "clipped": clip}
+    return trace_to_onnx(policy, Graph(), inputs, path, names, outputs, axes, opset, meta, check=check)
