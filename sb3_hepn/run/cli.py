@@ -274,13 +274,18 @@ def cmd_export(args) -> None:
         raise UsageError(str(exc)) from None
     model, run = load_model(model_path, safe=True)
     team_size = model.policy.team_size if isinstance(model.policy, GCSPolicy) else None
+    identity = dict(task=run["task"], env_kwargs=run["env_kwargs"], method=run["algo"])
+    errors: list[float] = []
+
+    def check(tmp: Path) -> None:  # real rows of the run's task, in whole teams, before the rename
+        rows = 16 * (team_size or 4)
+        errors.append(check_onnx(tmp, model.policy, n=rows, task=run["task"], env_kwargs=run["env_kwargs"]))
+
     if team_size:  # GCS decides for whole teams: the team decision in one graph
-        path = export_gcs_onnx(model, args.onnx)
+        path = export_gcs_onnx(model, args.onnx, check=check, **identity)
     else:
-        path = export_actor_onnx(model, args.onnx)
-    # real observation rows of the run's task, in whole teams
-    error = check_onnx(path, model.policy, n=16 * (team_size or 4), task=run["task"], env_kwargs=run["env_kwargs"])
-    _say(f"wrote {path} (onnxruntime matches torch on real rows: max abs error {error:.2e})")
+        path = export_actor_onnx(model, args.onnx, check=check, **identity)
+    _say(f"wrote {path} (onnxruntime matches torch on real rows: max abs error {errors[0]:.2e})")
 
 
 COMMANDS = {"train": cmd_train, "eval": cmd_eval, "export": cmd_export}
