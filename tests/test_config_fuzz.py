@@ -32,7 +32,8 @@ BASE = {
     "n_steps": 8,
     "policy_kwargs": {"hidden_dim": 8, "message_dim": 4},
 }
-WRONG_TYPES = ["five", "", [1], {"a": 1}, True, False, "lin_x", "1.0"]
+# strings that spell a number ("1.0", "1e-3") are numbers (PyYAML reads YAML 1.1); these are not
+WRONG_TYPES = ["five", "", [1], {"a": 1}, True, False, "lin_x", "1.0.0", "nan", "inf", "1e", "0x10", "1_000"]
 
 
 def _valid(field: Field, rng: random.Random):
@@ -46,15 +47,19 @@ def _valid(field: Field, rng: random.Random):
         return rng.choice(field.choices)
     low = field.low if math.isfinite(field.low) else -1e3
     high = min(field.high, 1e6)
+    spelled = rng.random() < 0.2  # a number written as a string, as PyYAML reads 1e-3
     if kind in ("int", "count"):
         lo = int(math.floor(low)) + (1 if field.open_low and float(low).is_integer() else 0)
         lo = max(lo, int(math.ceil(low)))
-        return rng.randint(lo, int(min(high, lo + 50)))
+        number = rng.randint(lo, int(min(high, lo + 50)))
+        return rng.choice([str(number), f"{number}e0", f"{number}.0"]) if spelled else number
     if kind in ("float", "schedule"):
         value = rng.uniform(low, high) if rng.random() < 0.5 else low + (high - low) * rng.random() ** 8
         if field.open_low and value <= low:
             value = low + (high - low) * 1e-3
-        return f"lin_{value!r}" if kind == "schedule" and rng.random() < 0.5 else float(value)
+        if kind == "schedule" and rng.random() < 0.5:
+            return f"lin_{value!r}"
+        return rng.choice([repr(float(value)), f"{value:.16e}"]) if spelled else float(value)
     if kind == "widths":
         return [rng.randint(1, 64) for _ in range(rng.randint(1, 3))]
     if kind == "activation":
@@ -68,7 +73,7 @@ def _valid(field: Field, rng: random.Random):
 
 def _invalid(field: Field, rng: random.Random):
     """A value that the field must refuse (by construction)."""
-    options = [w for w in WRONG_TYPES if not (field.kind == "schedule" and isinstance(w, str) and w == "1.0")]
+    options = list(WRONG_TYPES)
     if field.kind == "bool":
         options = ["yes", "no", 0, 1, 1.0, "true", None if not field.optional else "off"]
     elif field.kind == "choice":
@@ -258,7 +263,7 @@ def test_generated_malformed_files_are_one_line_exit_2(tmp_path, capsys, seed) -
 
 def test_resource_limits_fail_fast(tmp_path) -> None:
     for changes, message in (
-        ({"n_envs": 1024, "env_kwargs": {"n_agents": 100}}, "rows"),
+        ({"n_envs": 1024, "env_kwargs": {"n_agents": 100}}, "n_agents must be at most 64"),
         ({"n_steps": 1_000_000, "n_envs": 64}, "GB"),
     ):
         section = {**BASE, **changes}

@@ -3,16 +3,22 @@ command line's ``--hyperparams`` and a run's ``config.yml``.
 
 Each key that a method section may set (the RL Zoo keys, every argument of ``HEPNPPO`` and of
 every policy) has a :class:`Field`; :func:`check` turns a value read from yaml into the Python
-value the constructors take, or raises :class:`FieldError` with a one-line reason, and
-:func:`to_yaml` turns it back. Names stand for classes (``activation_fn: Tanh``,
-``optimizer_class: AdamW``) through fixed tables: nothing is ever evaluated. The upper limits
-are resource limits: a value beyond them fails at once instead of allocating for minutes.
+value the constructors take, or raises :class:`FieldError` with a one-line reason (values
+quoted through :func:`short_repr`, at most :data:`MAX_REPR_CHARS` characters), and
+:func:`to_yaml` turns it back. A number field also takes a number written as a string: PyYAML
+reads YAML 1.1, where ``1e-3`` and ``5E-4`` (no dot) are strings (:func:`number_from_text`).
+Names stand for classes (``activation_fn: Tanh``, ``optimizer_class: AdamW``) through fixed
+tables: nothing is ever evaluated. The upper limits are resource limits: a value beyond them
+fails at once instead of allocating for minutes.
 """
 
 from __future__ import annotations
 
 import math
+import re
+import reprlib
 from dataclasses import dataclass
+from decimal import Decimal
 from typing import Any
 
 import torch as th
@@ -30,6 +36,56 @@ OPTIMIZERS: dict[str, type[th.optim.Optimizer]] = {
 }
 #: the largest network width and the most layers a config may ask for
 MAX_WIDTH, MAX_LAYERS = 4096, 16
+#: the longest quoted value in a message, and the longest string read as a number
+MAX_REPR_CHARS, MAX_NUMBER_CHARS = 60, 64
+#: a decimal or scientific literal (``2``, ``-0.5``, ``.5``, ``1e-3``, ``+2.5E-2``); no nan or inf
+NUMBER_LITERAL = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+class _ShortRepr(reprlib.Repr):
+    """``reprlib`` limits, and no ``repr`` of a huge int (Python refuses more than 4,300 digits)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.maxstring = self.maxother = self.maxlong = MAX_REPR_CHARS
+        self.maxlist = self.maxtuple = self.maxdict = self.maxset = 4
+        self.maxlevel = 2
+
+    def repr_int(self, x: int, level: int) -> str:
+        if x.bit_length() > 3 * MAX_REPR_CHARS:  # more digits than a message shows
+            return f"<an integer of about {int(x.bit_length() * math.log10(2)) + 1:,} digits>"
+        return super().repr_int(x, level)
+
+
+_SHORT_REPR = _ShortRepr()
+
+
+def short_repr(value: Any) -> str:
+    """``repr(value)`` for a one-line message: at most :data:`MAX_REPR_CHARS` characters.
+
+    :param value: any value read from yaml (a long string, a huge int, a deep list)
+    """
+    text = _SHORT_REPR.repr(value)
+    return text if len(text) <= MAX_REPR_CHARS else text[: MAX_REPR_CHARS - 3] + "..."
+
+
+def number_from_text(text: str) -> int | float | None:
+    """The number a string spells (``"1e-3"`` -> ``0.001``, ``"3e2"`` -> ``300``), or ``None``.
+
+    Only decimal and scientific literals of at most :data:`MAX_NUMBER_CHARS` characters count
+    (no ``nan``, ``inf``, underscores or spaces); an exactly integral one is an ``int``. A literal
+    beyond float range gives ``inf``, which the range checks refuse.
+
+    :param text: the string as read from yaml
+    """
+    if len(text) > MAX_NUMBER_CHARS or not NUMBER_LITERAL.fullmatch(text):
+        return None
+    if re.fullmatch(r"[+-]?[0-9]+", text):
+        return int(text)
+    number = float(text)
+    if number.is_integer() and abs(number) < 2**53 and Decimal(text) == int(number):
+        return int(number)
+    return number
 
 
 class FieldError(ValueError):
@@ -158,42 +214,53 @@ POLICY_FIELDS: dict[str, Field] = {
 }
 
 
-def _number(value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise FieldError(f"got {type(value).__name__} {value!r}")
-    if not math.isfinite(value):
-        raise FieldError(f"got {value!r}")
-    return value
+def _number(value: Any) -> int | float:
+    """An int, a finite float, or a string that spells one (:func:`number_from_text`)."""
+    number = number_from_text(value) if isinstance(value, str) else value
+    if isinstance(number, bool) or not isinstance(number, (int, float)):
+        raise FieldError(f"got {type(value).__name__} {short_repr(value)}")
+    if isinstance(number, float) and not math.isfinite(number):  # an int is never inf (and may not fit a float)
+        raise FieldError(f"got {short_repr(value)}")
+    return number
 
 
-def _in_range(value: float, field: Field) -> None:
-    if not (value > field.low if field.open_low else value >= field.low) or value > field.high:
-        raise FieldError(f"got {value!r}")
+def _in_range(number: float, field: Field, value: Any) -> None:
+    """``number`` (read from ``value``, which the message quotes) within the field's range."""
+    if not (number > field.low if field.open_low else number >= field.low) or number > field.high:
+        raise FieldError(f"got {short_repr(value)}")
 
 
 def _widths(value: Any) -> list[int] | dict[str, list[int]]:
     if isinstance(value, dict):
         if set(value) != {"pi", "vf"}:
-            raise FieldError(f"a mapping needs exactly the keys pi and vf, got {sorted(map(str, value))}")
+            raise FieldError(f"a mapping needs exactly the keys pi and vf, got {short_repr(sorted(map(str, value)))}")
         return {key: _widths(value[key]) for key in ("pi", "vf")}  # type: ignore[misc]
     if not isinstance(value, list) or not 1 <= len(value) <= MAX_LAYERS:
-        raise FieldError(f"got {value!r}")
+        raise FieldError(f"got {short_repr(value)}")
     for size in value:
         if isinstance(size, bool) or not isinstance(size, int) or not 1 <= size <= MAX_WIDTH:
-            raise FieldError(f"layer sizes must be integers in [1, {MAX_WIDTH}], got {size!r}")
+            raise FieldError(f"layer sizes must be integers in [1, {MAX_WIDTH}], got {short_repr(size)}")
     return list(value)
 
 
 def _optimizer_kwargs(value: Any) -> dict[str, Any]:
+    """A mapping of names to numbers, booleans or lists of them (numbers as strings converted);
+    whether the optimizer takes them is checked by building it (:mod:`sb3_hepn.run.config`)."""
     if not isinstance(value, dict):
-        raise FieldError(f"got {type(value).__name__} {value!r}")
+        raise FieldError(f"got {type(value).__name__} {short_repr(value)}")
+    kwargs: dict[str, Any] = {}
     for key, item in value.items():
         if key in ("lr", "params") or not isinstance(key, str):
-            raise FieldError(f"{key!r} is not allowed (the learning rate is learning_rate)")
+            raise FieldError(f"{short_repr(key)} is not allowed (the learning rate is learning_rate)")
         items = item if isinstance(item, list) else [item]
-        if not items or not all(isinstance(x, bool) or math.isfinite(_number(x)) for x in items):
-            raise FieldError(f"{key}: got {item!r}")
-    return dict(value)
+        try:
+            numbers = [x if isinstance(x, bool) else _number(x) for x in items]
+        except FieldError:
+            numbers = []
+        if not numbers:
+            raise FieldError(f"{key}: got {short_repr(item)}")
+        kwargs[key] = numbers if isinstance(item, list) else numbers[0]
+    return kwargs
 
 
 def check(field: Field, value: Any) -> Any:
@@ -212,39 +279,40 @@ def _convert(field: Field, value: Any) -> Any:
     kind = field.kind
     if kind == "bool":
         if not isinstance(value, bool):
-            raise FieldError(f"got {type(value).__name__} {value!r}")
+            raise FieldError(f"got {type(value).__name__} {short_repr(value)}")
         return value
     if kind == "choice":
-        if value not in field.choices:
-            raise FieldError(f"got {value!r}")
+        if not isinstance(value, str) or value not in field.choices:
+            raise FieldError(f"got {short_repr(value)}")
         return value
     if kind == "schedule":
         if isinstance(value, str) and value.startswith("lin_"):
-            try:
-                start = float(value[4:])
-            except ValueError:
-                raise FieldError(f"bad schedule {value!r}") from None
-            _in_range(_number(start), field)
-            return LinearSchedule(start, 0.0, 1.0)
-        _in_range(_number(value), field)
-        return float(value)
-    if kind in ("int", "count"):
+            start = number_from_text(value[4:])
+            if start is None:
+                raise FieldError(f"bad schedule {short_repr(value)}")
+            _in_range(_number(start), field, value)
+            return LinearSchedule(float(start), 0.0, 1.0)
         number = _number(value)
+        _in_range(number, field, value)
+        return float(number)
+    if kind in ("int", "count"):
+        number = _number(value)  # a string spelling an integer ("3e2") is already an int
         if isinstance(number, float) and not (kind == "count" and number.is_integer()):
-            raise FieldError(f"got {type(value).__name__} {value!r}")
-        _in_range(number, field)
+            raise FieldError(f"got {type(value).__name__} {short_repr(value)}")
+        _in_range(number, field, value)
         return int(number)
     if kind == "float":
-        _in_range(_number(value), field)
-        return float(value)
+        number = _number(value)
+        _in_range(number, field, value)
+        return float(number)
     if kind == "widths":
         return _widths(value)
     if kind in ("activation", "optimizer"):
         table = ACTIVATIONS if kind == "activation" else OPTIMIZERS
         if isinstance(value, type) and value in table.values():  # already converted (Python callers)
             return value
-        if value not in table:
-            raise FieldError(f"got {value!r}")
+        if not isinstance(value, str) or value not in table:
+            raise FieldError(f"got {short_repr(value)}")
         return table[value]
     if kind == "optimizer_kwargs":
         return _optimizer_kwargs(value)
