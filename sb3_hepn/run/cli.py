@@ -9,19 +9,16 @@ import sys
 from pathlib import Path
 
 from envs import TASKS
+from sb3_hepn.run.config import MAX_SEED, ConfigError, shorten
 
 
 class UsageError(Exception):
     """A bad command line or config: one line on stderr, exit status 2."""
 
 
-#: seeds must fit numpy's and torch's seeding (episode k of an evaluation uses seed + k)
-MAX_SEED = 2**31 - 1
 MAX_EPISODES = 100_000
 #: the most frames ``eval --gif`` records (a 400 x 400 frame holds 160 kB until the GIF is written)
 MAX_GIF_FRAMES = 1_000
-#: the longest error line printed
-MAX_MESSAGE_CHARS = 400
 
 
 def _check_count(value: int | None, option: str, high: int, low: int = 1) -> None:
@@ -43,15 +40,6 @@ def _check_output_dir(path: str | Path, option: str) -> None:
         raise UsageError(f"{option} {path}: {existing} is a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise UsageError(f"{option} {path}: cannot create folders there ({existing} cannot be written)")
-
-
-def _short(message: str) -> str:
-    """``message`` on one line of at most :data:`MAX_MESSAGE_CHARS` characters."""
-    text = " ".join(message.split())
-    if len(text) <= MAX_MESSAGE_CHARS:
-        return text
-    half = (MAX_MESSAGE_CHARS - 5) // 2
-    return f"{text[:half]} ... {text[-half:]}"
 
 
 def _os_error(exc: OSError, advice: str = "") -> UsageError:
@@ -302,19 +290,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(argv: list[str] | None) -> int:
-    from sb3_hepn.run.config import ConfigError
-
     try:
         args = _parser().parse_args(argv)
         COMMANDS[args.command](args)
     except (ConfigError, UsageError) as exc:
-        print(f"error: {_short(str(exc))}", file=sys.stderr)
+        print(f"error: {shorten(str(exc))}", file=sys.stderr)
         return 2
     except BrokenPipeError:
         _quiet_stdout()
         return 141
     except OSError as exc:  # a read or write that failed outside the commands' own checks
-        print(f"error: {_short(str(_os_error(exc)))}", file=sys.stderr)
+        print(f"error: {shorten(str(_os_error(exc)))}", file=sys.stderr)
         return 2
     return 0
 
