@@ -88,6 +88,28 @@ def sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _held_message(run_dir: Path, holder: str) -> str:
+    return f"{run_dir}: another training (pid {holder}) is using this run directory"
+
+
+def check_unlocked(run_dir: Path) -> None:
+    """Refuse a run directory another training holds, without creating or changing anything.
+
+    :raises FileExistsError: the lock is held (the message names the holder's pid)
+    """
+    try:
+        fd = os.open(run_dir / LOCK_FILE, os.O_RDONLY)
+    except FileNotFoundError:
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        raise FileExistsError(_held_message(run_dir, holder)) from None
+    finally:
+        os.close(fd)  # closing releases a shared lock taken here
+
+
 @contextlib.contextmanager
 def lock_run_directory(run_dir: Path) -> Iterator[None]:
     """Hold an exclusive lock on a run directory for the block (``run_dir/.lock``, ``fcntl.flock``).
@@ -105,7 +127,7 @@ def lock_run_directory(run_dir: Path) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            raise FileExistsError(f"{run_dir}: another training (pid {holder}) is using this run directory") from None
+            raise FileExistsError(_held_message(run_dir, holder)) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         yield

@@ -29,6 +29,7 @@ from sb3_hepn.run.config import RunConfig
 from sb3_hepn.run.models import build_model, resume_model
 from sb3_hepn.run.run_files import (
     check_resumed_config,
+    check_unlocked,
     latest_checkpoint,
     lock_run_directory,
     model_identity,
@@ -272,6 +273,7 @@ def train(
     if resume and not run_dir.is_dir():
         raise FileNotFoundError(f"{run_dir}: no run to resume; train without --resume")
     if run_dir.is_dir():  # refuse before the lock, which would leave its file behind; checked again under it
+        check_unlocked(run_dir)
         _check_state(run_dir, run_state(run_dir), resume)
     with lock_run_directory(run_dir):
         state = run_state(run_dir)
