@@ -10,6 +10,8 @@ Node 0 is the ego agent, node ``k + 1`` is slot ``k`` of the layout (see :mod:`e
 - ``A`` (B, M, M): 1 between two present nodes, 0 elsewhere and on the diagonal;
 - ``mask`` (B, M): present nodes.
 
+:func:`node_type_indices` gives the type of every node (the same in every row of a layout).
+
 :func:`team_graph` builds the critic's graph of a whole team state instead: the same nodes,
 centred on their centroid and without the ego-relative scalars, so that one evaluation
 serves every agent of the team (read out at each agent's node).
@@ -21,7 +23,7 @@ from typing import NamedTuple
 
 import torch
 
-from envs.layout import EGO_DIM, GraphLayout
+from envs.layout import EGO_DIM, NODE_TYPES, GraphLayout
 
 
 class Graph(NamedTuple):
@@ -39,6 +41,13 @@ def node_feature_dim(layout: GraphLayout, use_sin: bool = False, team: bool = Fa
     if team:
         return type_dim + 1
     return 1 + type_dim + 2 + int(use_sin) + 1 + layout.n_extra
+
+
+def node_type_indices(layout: GraphLayout) -> torch.Tensor:
+    """(M,) long: the :data:`~envs.layout.NODE_TYPES` index of each node of ``layout``'s graphs
+    (node 0, the ego, an agent; node ``k + 1`` slot ``k``'s type), for :func:`observation_to_graph`
+    and :func:`team_graph` alike."""
+    return torch.tensor([NODE_TYPES.index(t) for t in ("agent", *layout.slot_types)], dtype=torch.long)
 
 
 def observation_to_graph(part: torch.Tensor, layout: GraphLayout, use_sin: bool = False) -> Graph:

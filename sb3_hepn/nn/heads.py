@@ -29,8 +29,15 @@ from sb3_hepn.nn.egn import (
     split_first_layer,
     weighted_mean,
 )
-from sb3_hepn.nn.graph import Graph, node_feature_dim, observation_to_graph
+from sb3_hepn.nn.graph import Graph, node_feature_dim, node_type_indices, observation_to_graph
 from sb3_hepn.nn.hepn import HEPN
+from sb3_hepn.nn.hierarchy import (
+    assignment_entropy,
+    clusters_used,
+    hard_assignment,
+    random_partition_like,
+    spatial_coherence,
+)
 
 OUTS = ("action", "value")
 
@@ -101,23 +108,66 @@ class GraphHead(nn.Module):
 
 class HEPNHead(GraphHead):
     """HEPN on one graph part; its auxiliary loss is the partition loss (Eq. 11, ``"partition_loss"``),
-    computed only while gradients are enabled (training, not rollouts).
+    computed only while gradients are enabled (training, not rollouts), and never with
+    ``partition="none"`` (then the head returns no loss).
+
+    The type of every node (:func:`~sb3_hepn.nn.graph.node_type_indices` of ``layout``) is a
+    buffer (not saved in the state dict) passed to HEPN's forward for ``partition="task"``.
 
     :param layout: the graph part this head reads
     :param out: ``"action"`` (Eq. 17) or ``"value"`` (``phi_V``)
     :param use_sin: feed ``sin(theta)``
     :param team: the head reads team graphs
     :param hepn_kwargs: the arguments of :class:`~sb3_hepn.nn.hepn.HEPN` after ``node_in_dim``
+        (``partition``, ``partition_k``, ``assignment_temperature`` among them)
     """
 
     def __init__(self, layout: GraphLayout, out: str, use_sin: bool = False, team: bool = False, **hepn_kwargs) -> None:
         super().__init__(layout, out, use_sin, team)
         self.network = HEPN(self.in_dim, out=out, **hepn_kwargs)
+        self.register_buffer("node_types", node_type_indices(layout), persistent=False)
 
     def node_outputs_and_losses(self, graph: Graph, n_readout: int) -> tuple[Tensor, dict[str, Tensor]]:
-        out = self.network(*graph, readout_nodes=n_readout)
+        out = self.network(*graph, readout_nodes=n_readout, node_types=self.node_types)
         losses = {} if out.partition_loss is None else {"partition_loss": out.partition_loss}
         return (out.node_action if self.out == "action" else out.node_value), losses
+
+    def graph(self, part: Tensor) -> Graph:
+        """The masked graph of each row of ``part`` (B, layout.size), as :meth:`forward` builds it."""
+        return mask_graph(observation_to_graph(part, self.layout, self.use_sin))
+
+    def partition_diagnostics(self, part: Tensor, seed: int = 0) -> dict[str, Tensor]:
+        """What the assignment ``P`` of the rows ``part`` (B, layout.size) learned, as scalars:
+
+        - ``cut``, ``orth``, ``loss``: the partition loss's terms and ``cut + beta orth``, means
+          over the rows (not for ``partition="none"``);
+        - ``entropy``: the mean entropy of a present node's assignment, in units of ``log K``;
+        - ``clusters_used``: the mean over rows of the clusters that the hard assignment
+          (``argmax_k P``) gives at least one present node;
+        - ``coherence``: :func:`~sb3_hepn.nn.hierarchy.spatial_coherence` of the hard assignment
+          (mean distance within a cluster / between clusters, pooled over the rows), and
+          ``coherence_random`` the same for a random partition with the same cluster sizes
+          (shuffled with ``seed``); lower than random: spatially coherent clusters.
+
+        Reads the network up to the assignment only; call it without gradients.
+        """
+        X, H, A, mask = self.graph(part)
+        network = self.network
+        P = network.assignment(X, H, A, mask)
+        stats: dict[str, Tensor] = {}
+        if network.partition != "none":
+            cut, orth = network.partition_terms(P, X, A, mask, self.node_types)
+            stats.update(cut=cut.mean(), orth=orth.mean(), loss=(cut + network.beta * orth).mean())
+        labels = hard_assignment(P, mask)
+        generator = th.Generator(device=P.device).manual_seed(seed)
+        positions = X[:, :, 0]
+        stats.update(
+            entropy=assignment_entropy(P, mask).mean(),
+            clusters_used=clusters_used(labels, P.shape[-1]).to(P.dtype).mean(),
+            coherence=spatial_coherence(positions, labels),
+            coherence_random=spatial_coherence(positions, random_partition_like(labels, generator)),
+        )
+        return stats
 
     def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:
         return self.node_outputs_and_losses(graph, n_readout)[0]

@@ -21,8 +21,11 @@ Decisions (where the paper leaves room; docs/method.md, "What is reconstructed")
 - absent nodes' ``X`` and ``H`` are replaced by 0 on entry, so whatever they hold has
   exactly no influence (bit for bit). A node that is present but has no edges still takes
   part in the ECM pooling, so "outside the visual range" must be expressed by the mask;
-- the partition loss uses the *input* positions ``X^(0)`` (channel 0) and the masked ``A``:
-  it scores the assignment against the physical layout, not against learned coordinates;
+- the partition loss uses the *input* positions ``X^(0)`` (channel 0) and the masked ``A``
+  (and, for ``partition="task"``, the node types): it scores the assignment against the
+  physical layout, not against learned coordinates. ``partition`` selects it (one of
+  :data:`~sb3_hepn.nn.hierarchy.PARTITIONS`; what each optimises: :mod:`sb3_hepn.nn.hierarchy`);
+  ``"none"`` computes none;
 - critic: ``phi_o`` is Linear-SiLU-Linear-SiLU to ``hidden_dim`` features, ``phi_V`` one
   Linear; the actor's ``phi_o`` ends linearly in C coefficients (Eq. 17 unbounded; SB3
   clips actions);
@@ -39,7 +42,12 @@ from torch import Tensor, nn
 
 from sb3_hepn.nn.egn import EGN, channel_pair_products, mask_graph
 from sb3_hepn.nn.graph import Graph
-from sb3_hepn.nn.hierarchy import EquivariantClusterModule, partition_loss, remap
+from sb3_hepn.nn.hierarchy import (
+    EquivariantClusterModule,
+    check_partition_arguments,
+    partition_loss_terms,
+    remap,
+)
 
 OUTPUTS = ("action", "value", "q")
 
@@ -126,8 +134,13 @@ class HEPN(nn.Module):
     :param n_clusters: K
     :param pooling: ``"mean"`` (translation-equivariant) or ``"sum"`` (O(n) only)
     :param out: ``"action"`` (Eq. 17), ``"value"`` (phi_V) or ``"q"`` (phi_Q)
-    :param sigma: length scale of the partition loss affinity
+    :param sigma: length scale of the ``"gaussian"`` partition loss affinity
     :param beta: weight of L_orth in the partition loss
+    :param partition: the partition loss: ``"gaussian"`` (the original, default), ``"knn_mincut"``,
+        ``"task"`` (needs ``node_types`` in :meth:`forward`; without them the kNN graph) or
+        ``"none"`` (:mod:`sb3_hepn.nn.hierarchy`)
+    :param partition_k: neighbours per node of the kNN graph (``"knn_mincut"``, ``"task"``'s fallback)
+    :param assignment_temperature: T of ``P = softmax(phi_p(H) / T)`` (1.0: the plain softmax)
     :param coord_init_gain: xavier gain of the phi_x last layers
     :param coord_hidden_dim: hidden width of the phi_x MLPs (None: ``message_dim``)
     :param message_dim: width of the edge messages and edge MLPs (None: ``hidden_dim``, as
@@ -149,16 +162,21 @@ class HEPN(nn.Module):
         coord_init_gain: float = 1e-3,
         coord_hidden_dim: int | None = None,
         message_dim: int | None = None,
+        partition: str = "gaussian",
+        partition_k: int = 2,
+        assignment_temperature: float = 1.0,
     ) -> None:
         super().__init__()
         if out not in OUTPUTS:
             raise ValueError(f"out must be one of {OUTPUTS}, got {out!r}")
+        check_partition_arguments(partition, partition_k, assignment_temperature)
         self.out, self.sigma, self.beta = out, sigma, beta
+        self.partition, self.partition_k = partition, partition_k
         self.norm = nn.LayerNorm(node_in_dim)
         self.embed = nn.Linear(node_in_dim, hidden_dim)
         coord = dict(coord_init_gain=coord_init_gain, coord_hidden_dim=coord_hidden_dim, message_dim=message_dim)
         self.egn_low = EGN(hidden_dim, n_layers, n_channels, **coord)
-        self.ecm = EquivariantClusterModule(hidden_dim, n_clusters, pooling)
+        self.ecm = EquivariantClusterModule(hidden_dim, n_clusters, pooling, temperature=float(assignment_temperature))
         self.egn_high = EGN(hidden_dim, n_high_layers, n_channels, **coord)
         if out == "action":
             self.action_module = ActionModule(hidden_dim, n_channels, n_channels)
@@ -176,6 +194,7 @@ class HEPN(nn.Module):
         action: Tensor | None = None,
         readout_nodes: int | None = 1,
         with_partition_loss: bool | None = None,
+        node_types: Tensor | None = None,
     ) -> HEPNOutput:
         """
         :param X: (B, M, C, n) vectors, node 0 the ego
@@ -187,10 +206,12 @@ class HEPN(nn.Module):
             ``node_value``); ``None``: at every node. ``action``, ``value`` and ``h_out`` are
             node 0's
         :param with_partition_loss: compute the partition loss (default: only while gradients
-            are enabled; otherwise both partition-loss fields are ``None``)
+            are enabled; otherwise, and always for ``partition="none"``, both partition-loss
+            fields are ``None``)
+        :param node_types: (M,) or (B, M) :data:`envs.layout.NODE_TYPES` index of each node
+            (``partition="task"``)
         """
-        X0, H0, A, mask = mask_graph(Graph(X, H, A, mask))
-        XL, HL = self.egn_low(X0, self.embed(self.norm(H0)), A, mask)
+        X0, A, mask, XL, HL = self.low_level(X, H, A, mask)
         g = self.ecm(XL, HL, A, mask)
         ones = torch.ones(g.P.shape[0], g.P.shape[2], dtype=torch.bool, device=X.device)
         Xh, Hh = self.egn_high(g.X_high, g.H_high, g.A_high, ones)
@@ -198,7 +219,10 @@ class HEPN(nn.Module):
         Xhat, Xhat_map = XL - X0, X_map - X0
         if with_partition_loss is None:
             with_partition_loss = torch.is_grad_enabled()
-        part = partition_loss(g.P, X0[:, :, 0], A, mask, self.sigma, self.beta, "none") if with_partition_loss else None
+        part = None
+        if with_partition_loss and self.partition != "none":
+            cut, orth = self.partition_terms(g.P, X0, A, mask, node_types)
+            part = cut + self.beta * orth
         # heads at the readout nodes only (the ego, or every agent of a team graph)
         sl = slice(0, readout_nodes)
         H_out = self.action_module(Xhat[:, sl], Xhat_map[:, sl], HL[:, sl], H_map[:, sl])
@@ -215,6 +239,29 @@ class HEPN(nn.Module):
             value = self.q_head(H_out[:, 0], action)
         return HEPNOutput(
             act, value, H_out[:, 0], g.P, None if part is None else part.mean(), part, node_action, node_value
+        )
+
+    def low_level(self, X: Tensor, H: Tensor, A: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Mask the graph and run the low-level EGN: ``X^(0), A, mask, X^(L), H^(L)``."""
+        X0, H0, A, mask = mask_graph(Graph(X, H, A, mask))
+        XL, HL = self.egn_low(X0, self.embed(self.norm(H0)), A, mask)
+        return X0, A, mask, XL, HL
+
+    def assignment(self, X: Tensor, H: Tensor, A: Tensor, mask: Tensor) -> Tensor:
+        """The soft assignment ``P`` (B, M, K) alone (the network up to the ECM's ``phi_p``)."""
+        _, _, mask, _, HL = self.low_level(X, H, A, mask)
+        return self.ecm.assign(HL, mask)
+
+    def partition_terms(
+        self, P: Tensor, X0: Tensor, A: Tensor, mask: Tensor, node_types: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Per-graph ``(L_cut, L_orth)`` of this network's partition option (not ``"none"``).
+
+        :param P: (B, M, K), :param X0: (B, M, C, n) masked input vectors (channel 0 positions),
+        :param A: (B, M, M) masked edge weights, :param mask: (B, M), :param node_types: (M,) or (B, M)
+        """
+        return partition_loss_terms(
+            P, X0[:, :, 0], A, mask, self.sigma, partition=self.partition, node_types=node_types, k=self.partition_k
         )
 
     def q_value(self, h_out: Tensor, action: Tensor) -> Tensor:

@@ -15,12 +15,14 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from envs.layout import GraphLayout, ObservationLayout
 from sb3_hepn.nn.heads import EGNNHead, GNNHead, GraphHead, HEPNHead
+from sb3_hepn.nn.hierarchy import check_partition_arguments
 from sb3_hepn.policies.base import MAPPOPolicy
 from sb3_hepn.policies.mlp import MAPPOMlpPolicy  # noqa: F401  (the old import path, kept for saved models)
 from sb3_hepn.policies.team_critic import TeamCritic
@@ -119,9 +121,23 @@ class HEPNPolicy(GraphPolicy):
     :param n_high_layers: EGN layers on the cluster graph
     :param n_clusters: K, clusters of the soft assignment
     :param pooling: ``"mean"`` (count-normalised, default) or ``"sum"`` (the supplement's)
-    :param sigma: length scale of the partition-loss affinity (about the visual range)
+    :param sigma: length scale of the ``"gaussian"`` partition-loss affinity (about the visual range)
     :param beta: weight of ``L_orth`` in the partition loss
     :param coord_hidden_dim: hidden width of the coordinate MLPs ``phi_x`` (None: ``message_dim``)
+    :param partition: the partition loss (:mod:`sb3_hepn.nn.hierarchy`), of the actor and the critic alike:
+
+        - ``"gaussian"`` (default, the original): ``||rownorm(P^T W P) - I||_F + beta L_orth`` on
+          the dense affinity ``W = exp(-d^2 / sigma^2)``; over a few nearby nodes ``W`` is near
+          uniform, so it mostly balances the cluster sizes;
+        - ``"knn_mincut"``: MinCutPool's normalised cut ``-Tr(P^T A~ P) / Tr(P^T D~ P)`` plus
+          ``beta L_orth`` on the ``partition_k``-nearest-neighbour graph: balanced clusters of
+          near neighbours;
+        - ``"task"``: the same cut on the task's links (an agent with its nearest pool and the
+          agents sharing it, pursuers with the prey); graphs without such links (Rendezvous)
+          use the kNN graph;
+        - ``"none"``: no partition loss (the policy returns none; ``P`` learns from PPO alone)
+    :param partition_k: neighbours per node of the kNN graph (``"knn_mincut"``, ``"task"``)
+    :param assignment_temperature: T of the soft assignment ``softmax(phi_p(H) / T)`` (1.0: the original)
     :param kwargs: the shared graph arguments of :class:`GraphPolicy` (``hidden_dim=64``,
         ``n_layers=1``: EGN layers before the cluster module, ``message_dim=16``, ``use_sin``,
         ``team_critic``) and those of :class:`~sb3_hepn.policies.base.MAPPOPolicy`
@@ -139,12 +155,31 @@ class HEPNPolicy(GraphPolicy):
         sigma: float = 1.0,
         beta: float = 1.0,
         coord_hidden_dim: int | None = None,
+        partition: str = "gaussian",
+        partition_k: int = 2,
+        assignment_temperature: float = 1.0,
         **kwargs: Any,
     ) -> None:
         _check_positive_ints(n_high_layers=n_high_layers, n_clusters=n_clusters)
+        check_partition_arguments(partition, partition_k, assignment_temperature)
         self.n_high_layers, self.n_clusters, self.pooling = n_high_layers, n_clusters, pooling
         self.sigma, self.beta, self.coord_hidden_dim = sigma, beta, coord_hidden_dim
+        self.partition, self.partition_k = partition, partition_k
+        self.assignment_temperature = float(assignment_temperature)
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
+
+    @th.no_grad()
+    def partition_diagnostics(self, obs: th.Tensor, seed: int = 0) -> dict[str, float]:
+        """What the actor's assignment learned on observation rows ``obs`` (no gradients):
+        :meth:`~sb3_hepn.nn.heads.HEPNHead.partition_diagnostics` (the loss terms of
+        ``partition``, the assignment's entropy, the clusters used, and the spatial coherence
+        against a random partition of the same sizes), as floats.
+
+        :param obs: observation rows (a sample: ``HEPNPPO`` logs at most 1,024 per update)
+        :param seed: seed of the random partition
+        """
+        part = self._features(obs)[:, self._actor_slice]
+        return {name: float(value) for name, value in self.actor.partition_diagnostics(part, seed).items()}
 
     def _head(self, layout: GraphLayout, out: str, team: bool = False) -> HEPNHead:
         return HEPNHead(
@@ -162,6 +197,9 @@ class HEPNPolicy(GraphPolicy):
             beta=self.beta,
             coord_hidden_dim=self.coord_hidden_dim,
             message_dim=self.message_dim,
+            partition=self.partition,
+            partition_k=self.partition_k,
+            assignment_temperature=self.assignment_temperature,
         )
 
 

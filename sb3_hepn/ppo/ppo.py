@@ -525,11 +525,20 @@ class HEPNPPO(OnPolicyAlgorithm):
         self, logs: dict[str, list[float]], last_kls: list[float], clip_range: float, clip_range_vf: float | None
     ) -> None:
         """Log an update: each loss's mean over minibatches (``loss``: the last, ``approx_kl``:
-        the last epoch's mean, as SB3 does), and the state of the critic and the schedules."""
+        the last epoch's mean, as SB3 does), the state of the critic and the schedules, and for
+        a policy with ``partition_diagnostics`` (HEPN) what its assignment learned, on at most
+        1,024 rows of the rollout spread over the buffer (``train/partition/<name>``)."""
         for name, values in logs.items():
             value = {"loss": values[-1], "approx_kl": np.mean(last_kls)}.get(name, np.mean(values))
             self.logger.record(f"train/{name}", value)
         buffer = self.rollout_buffer
+        diagnostics = getattr(self.policy, "partition_diagnostics", None)
+        if diagnostics is not None:
+            rows = buffer.observations.reshape(-1, buffer.observations.shape[-1])
+            rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), 1024)).round().astype(int)]
+            with th.no_grad():
+                for name, value in diagnostics(th.as_tensor(rows, device=self.device)).items():
+                    self.logger.record(f"train/partition/{name}", value)
         self.logger.record(
             "train/explained_variance", explained_variance(buffer.values.flatten(), buffer.returns.flatten())
         )
