@@ -32,7 +32,11 @@ class Variant(NamedTuple):
 #: the registry's methods at their policies' defaults (hepn-nopart times as hepn), and variants
 METHODS: dict[str, Variant] = {
     "sb3-mlp": Variant(None, {}, "SB3 PPO MlpPolicy (reference)"),
-    **{name: Variant(spec.policy, {}, spec.description) for name, spec in ALGOS.items() if not spec.fixed},
+    **{
+        name: Variant(spec.policy, dict(spec.policy_fixed), spec.description)
+        for name, spec in ALGOS.items()
+        if not spec.fixed
+    },
     "hepn-wide": Variant(
         "HEPNPolicy",
         dict(hidden_dim=128, message_dim=128, n_layers=2),

@@ -275,6 +275,8 @@ def test_every_method_takes_nearest_neighbour_observations(algo: str) -> None:
         with pytest.raises(ValueError, match="max_neighbours"):
             HEPNPPO(spec.policy, venv, n_steps=4, seed=0)
         return
-    model = HEPNPPO(spec.policy, venv, n_steps=4, n_epochs=1, seed=0, **spec.fixed)
+    policy_kwargs = dict(layout=venv.layout, **spec.policy_fixed)
+    model = HEPNPPO(spec.policy, venv, n_steps=4, n_epochs=1, seed=0, policy_kwargs=policy_kwargs, **spec.fixed)
+    assert all(getattr(model.policy, key) == value for key, value in spec.policy_fixed.items())
     model.learn(2 * 4 * venv.num_envs)
     assert model._n_updates == 2 and all(th.isfinite(p).all() for p in model.policy.parameters())

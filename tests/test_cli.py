@@ -501,3 +501,20 @@ def test_eval_on_another_team_size_with_the_same_weights(tmp_path, capsys):
         assert main(["eval", "--model", str(hepn), "--episodes", "2", "--env-kwargs", f"{key}:{value}"]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and key in err and "Traceback" not in err, (key, value, err)
+
+
+def test_the_partition_variants_train_with_their_own_loss(tmp_path):
+    from sb3_hepn.run.algos import ALGOS
+
+    for algo in ("hepn-knn", "hepn-task"):
+        config = _config(tmp_path, task="pursuit", algo=algo, n_timesteps=96)
+        runs = str(tmp_path / "runs")
+        assert (
+            main(
+                ["train", "--task", "pursuit", "--algo", algo, "--config", str(config), "--runs", runs, "--no-progress"]
+            )
+            == 0
+        )
+        model = HEPNPPO.load(tmp_path / "runs" / "pursuit" / f"{algo}_seed0" / "model.zip")
+        assert model.policy.partition == ALGOS[algo].policy_fixed["partition"]
+        assert model.policy.actor.network.partition == model.policy.partition

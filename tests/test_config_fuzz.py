@@ -104,7 +104,7 @@ def _policy_for(key: str) -> tuple[str, str]:
         for cls in inspect.getmro(spec.policy_class):
             if "__init__" in vars(cls):
                 params |= set(inspect.signature(cls.__init__).parameters)
-        if key in params and not spec.fixed:
+        if key in params and not spec.fixed and key not in spec.policy_fixed:
             return name, spec.policy
     raise AssertionError(key)
 
@@ -269,3 +269,15 @@ def test_resource_limits_fail_fast(tmp_path) -> None:
         section = {**BASE, **changes}
         with pytest.raises(ConfigError, match=message):
             load_config(_write(tmp_path, section, "hepn"), "rendezvous", "hepn")
+
+
+def test_a_method_s_own_policy_arguments_cannot_be_overridden(tmp_path) -> None:
+    fixed = [(algo, key, value) for algo, spec in ALGOS.items() for key, value in spec.policy_fixed.items()]
+    assert fixed  # the HEPN partition variants
+    for algo, key, value in fixed:
+        section = yaml.safe_load(yaml.safe_dump(BASE))
+        section["policy_kwargs"][key] = "gaussian" if value != "gaussian" else "none"
+        with pytest.raises(ConfigError, match=f"policy_kwargs.{key}: fixed to {value!r} by the method {algo!r}"):
+            load_config(_write(tmp_path, section, algo), "rendezvous", algo)
+        config = load_config(_write(tmp_path, yaml.safe_load(yaml.safe_dump(BASE)), algo), "rendezvous", algo)
+        assert key not in config.policy_kwargs  # the method adds it when it builds the model

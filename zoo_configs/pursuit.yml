@@ -16,6 +16,8 @@ pursuit_v0:
     gradient_chunk_size: 4096     # the same update, evaluated in chunks of rows: bounded memory
   hepn: {}                        # HEPNPolicy: hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters
   hepn-nopart: {}                 # the same without the partition loss (the ablation)
+  hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
+  hepn-task: {}                   # HEPN with the normalised cut on the task's links (agent-pool, agent-prey)
   egnn: {}                        # one EGN layer, HEPN's low level without the hierarchy
   gnn: {}                         # two message-passing layers on raw coordinates
   mlp: {}                         # net_arch [128, 128] with LayerNorm (Table 1's hidden size 128)

@@ -31,6 +31,8 @@ resource_collection_v0:
     policy_kwargs:
       log_std_init: -2.5
   hepn-nopart: {}                 # HEPN without the partition loss, from the reward alone (the ablation)
+  hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
+  hepn-task: {}                   # HEPN with the normalised cut on the task's links (agent-pool, agent-prey)
   egnn: {}                        # one EGN layer, HEPN's low level without the hierarchy
   gnn: {}                         # two message-passing layers on raw coordinates
   mlp: {}                         # net_arch [128, 128] with LayerNorm (Table 1's hidden size 128)

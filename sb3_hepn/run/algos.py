@@ -17,12 +17,14 @@ class AlgoSpec:
     :param policy: default policy alias of ``algorithm``
     :param fixed: constructor arguments that define the method (not overridable by a config)
     :param description: one line for ``--help`` and the benchmark reports
+    :param policy_fixed: policy arguments that define the method (not overridable by a config)
     """
 
     algorithm: type
     policy: str
     fixed: dict[str, Any] = field(default_factory=dict)
     description: str = ""
+    policy_fixed: dict[str, Any] = field(default_factory=dict)
 
     @property
     def policy_class(self) -> type:
@@ -48,6 +50,18 @@ ALGOS: dict[str, AlgoSpec] = {
     ),
     "hepn-nopart": AlgoSpec(
         HEPNPPO, "HEPNPolicy", fixed={"partition_coef": 0.0}, description="HEPN without the partition loss"
+    ),
+    "hepn-knn": AlgoSpec(
+        HEPNPPO,
+        "HEPNPolicy",
+        policy_fixed={"partition": "knn_mincut"},
+        description="HEPN with MinCutPool's normalised cut on the k-nearest-neighbour graph as its partition loss",
+    ),
+    "hepn-task": AlgoSpec(
+        HEPNPPO,
+        "HEPNPolicy",
+        policy_fixed={"partition": "task"},
+        description="HEPN with the normalised cut on the task's links (agent-pool, agent-prey) as its partition loss",
     ),
     "hepn": AlgoSpec(HEPNPPO, "HEPNPolicy", description="HEPN actor and critic, partition loss"),
 }

@@ -549,6 +549,9 @@ def validate_section(
     for key in policy_kwargs:
         if key not in policy_params or key not in POLICY_FIELDS:
             raise ConfigError(f"{at.parent(f'policy_kwargs.{key}')}: unknown key {short_repr(key)}")
+        if key in spec.policy_fixed:
+            fixed = spec.policy_fixed[key]
+            raise ConfigError(f"{at.key(f'policy_kwargs.{key}')}: fixed to {fixed!r} by the method {algo!r}")
     policy_kwargs = {
         key: _checked(POLICY_FIELDS[key], value, at.key(f"policy_kwargs.{key}")) for key, value in policy_kwargs.items()
     }

@@ -26,6 +26,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 from envs.scripted import EXPERTS
+from sb3_hepn.nn.hierarchy import PARTITIONS
 
 #: names the configs may use for classes
 ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -202,6 +203,9 @@ POLICY_FIELDS: dict[str, Field] = {
     "team_critic": Field("bool"),
     "n_high_layers": Field("int", 1, MAX_LAYERS),
     "n_clusters": Field("int", 1, 64),
+    "partition": Field("choice", choices=PARTITIONS),
+    "partition_k": Field("int", 1, 64),
+    "assignment_temperature": _positive(1e6),
     "pooling": Field("choice", choices=("mean", "sum")),
     "sigma": _positive(1e6),
     "beta": _nonnegative(1e6),
