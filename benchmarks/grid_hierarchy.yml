@@ -1,0 +1,18 @@
+# Where the hierarchy should matter (results/grid_hierarchy), read with yaml.safe_load: HEPN's
+# partition options against HEPN without its partition loss and the flat EGNN, at the team sizes
+# where clusters have something to group, from the team reward alone. `hepn` is today's loss
+# (gaussian), `hepn-knn` MinCutPool's normalised cut on the k-nearest-neighbour graph, `hepn-task`
+# the same cut on the task's links (docs/method.md, "Partition loss"). Budgets and visual ranges are
+# those of benchmarks/grid.yml, so its N = 8 cells of egnn, hepn-nopart and hepn (seeds 0 to 2)
+# are the same cells. Resumable: `python -m benchmarks.learning --grid benchmarks/grid_hierarchy.yml
+# --out results/grid_hierarchy --workers 2` runs what is missing.
+defaults:
+  methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task]
+  seeds: [0, 1, 2]
+  half_plane: true          # train in one half-plane, test the mirrored one
+  transfer_factor: 2        # also scored at 2N
+  eval_episodes: 20
+tasks:
+  pursuit: {n_agents: [8, 16], steps: 500000, visual_range: 1.0}
+  rendezvous: {n_agents: [16], steps: 150000, visual_range: 2.0}
+  resource_collection: {n_agents: [8, 16], steps: 300000, visual_range: 1.0}
