@@ -154,6 +154,8 @@ class SwarmEnv(BoundedSpaces, ParallelEnv):
         self._build_spaces()
         self._rng = np.random.default_rng()
         self._renderer = None
+        #: (N, 3) RGB colours of the agents in rendered frames (``None``: the agent colour), e.g. by cluster
+        self.agent_colours: np.ndarray | None = None
         self._warned_options = False
         # true state, filled by reset()
         self.agent_positions = np.zeros((self.n_agents, 2))

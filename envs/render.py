@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
+#: colours of clusters (``eval --gif-clusters``), distinct from the bodies' own
+CLUSTER_COLOURS = np.array(
+    [(230, 120, 0), (140, 60, 190), (0, 160, 170), (200, 40, 120), (110, 110, 20), (20, 20, 120), (150, 90, 40)],
+    dtype=np.uint8,
+)
+
 COLOURS = {
     "background": (255, 255, 255),
     "range": (200, 200, 215),
@@ -52,8 +58,11 @@ class Renderer:
             radius = getattr(env, "pool_radius", 0.05) * scale if node_type == "pool" else 6
             self._disc(img, p, max(radius, 3), COLOURS[node_type])
         heading_ends = to_px(env.agent_positions + 0.12 * env.agent_headings * extent / self.min_extent)
-        for p, q in zip(to_px(env.agent_positions), heading_ends):
-            self._disc(img, p, 5, COLOURS["agent"])
+        colours = getattr(env, "agent_colours", None)
+        if colours is None:
+            colours = [COLOURS["agent"]] * len(env.agent_positions)
+        for p, q, colour in zip(to_px(env.agent_positions), heading_ends, colours):
+            self._disc(img, p, 5, tuple(int(c) for c in colour))
             self._line(img, p, q, COLOURS["heading"])
         return img
 

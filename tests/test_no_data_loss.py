@@ -413,3 +413,13 @@ def test_ctrl_c_at_any_moment_of_start_up_and_a_closed_pipe_leave_no_traceback(r
     done = subprocess.run(shell, shell=True, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert "Traceback" not in done.stderr and "BrokenPipe" not in done.stderr, done.stderr
     assert json.loads((run / "eval.json").read_text())["episodes"] == 1  # the work was done and kept
+
+
+def test_gif_clusters_needs_a_gif_and_writes_one(runs, tmp_path, capsys) -> None:
+    run = _copy_run(runs["resource_collection"], tmp_path)
+    model = str(run / "model.zip")
+    err = _refused(["eval", "--model", model, "--episodes", "1", "--gif-clusters"], capsys, run)
+    assert "--gif" in err
+    gif = tmp_path / "clusters.gif"
+    assert main(["eval", "--model", model, "--episodes", "1", "--gif", str(gif), "--gif-clusters"]) == 0
+    assert gif.read_bytes()[:6] in (b"GIF87a", b"GIF89a")

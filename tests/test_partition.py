@@ -492,3 +492,28 @@ def test_node_types_follow_the_layout() -> None:
         P, pos, A, torch.ones(1, len(types), dtype=bool), partition="task", node_types=types
     )
     assert torch.isfinite(cut).all() and torch.isfinite(orth).all()
+
+
+# ---------------------------------------------------------------- the team's clusters (eval --gif-clusters)
+@pytest.mark.parametrize("task", ["pursuit", "resource_collection"])
+def test_team_clusters_are_one_label_per_agent_and_keep_the_symmetries(task: str) -> None:
+    from sb3_hepn.common.symmetry import random_orthogonal as orthogonal
+    from sb3_hepn.common.symmetry import transform_observation
+
+    venv, obs = _rows(task, n_agents=4)
+    policy = _model(venv).policy
+    K = policy.n_clusters
+    labels = policy.team_clusters(obs)
+    assert labels.shape == (2, 4) and labels.dtype == torch.int64 and ((labels >= 0) & (labels < K)).all()
+    generator = torch.Generator().manual_seed(3)
+    for team in range(2):
+        rows = obs[4 * team : 4 * team + 4]
+        q = orthogonal(1, generator=generator).expand(4, 2, 2)
+        t = torch.randn(1, 2, generator=generator).expand(4, 2)
+        moved = transform_observation(rows, venv.layout, q, t)
+        assert torch.equal(policy.team_clusters(moved)[0], labels[team])  # rotated, reflected, translated
+    with pytest.raises(ValueError, match="not grouped by team"):
+        policy.team_clusters(obs[[0, 2, 1, 3, 4, 5, 6, 7]])
+    plain = _model(venv, team_critic=False).policy
+    with pytest.raises(ValueError, match="team_critic=False"):
+        plain.team_clusters(obs)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from envs import make_parallel_env
+from envs.render import CLUSTER_COLOURS
 from envs.scoring import normalised_score, yardstick
 from sb3_hepn.common.files import atomic_write, write_text
 from sb3_hepn.common.wrappers import CentralisedCriticWrapper
@@ -35,6 +36,7 @@ def evaluate(
     seed: int = 10_000,
     gif: str | Path | None = None,
     normalise: bool = True,
+    gif_clusters: bool = False,
 ) -> dict[str, Any]:
     """Run ``episodes`` episodes of ``task`` with ``model`` and summarise them.
 
@@ -49,6 +51,8 @@ def evaluate(
     :param deterministic: use the policy's mean action (else sample)
     :param seed: episode ``k`` starts from ``reset(seed=seed + k)``
     :param gif: write the first episode as an animated GIF here
+    :param gif_clusters: colour each agent in the GIF by its cluster in the policy's team
+        assignment (a HEPN policy's ``team_clusters``; the labels of one frame are shared by the team)
     :param normalise: also play the task's scripted reference and uniformly random commands on the
         same episodes and report ``normalised_score = (R - R_random) / (R_reference - R_random)``
         (:mod:`envs.scoring`)
@@ -64,11 +68,15 @@ def evaluate(
         records: list[dict[str, float]] = []
         total, done = 0.0, False
         while not done:
+            agents = list(obs)
+            rows = np.stack([obs[a] for a in agents])
             if gif and k == 0:
+                if gif_clusters:
+                    labels = model.policy.team_clusters(model.policy.obs_to_tensor(rows)[0])[0].cpu().numpy()
+                    base.agent_colours = CLUSTER_COLOURS[labels % len(CLUSTER_COLOURS)]
                 frame = annotate_frame(env.render(), len(records), total, ("agent", *base.entity_types))
                 frames.append(gif_frame(frame))
-            agents = list(obs)
-            actions, _ = model.predict(np.stack([obs[a] for a in agents]), deterministic=deterministic)
+            actions, _ = model.predict(rows, deterministic=deterministic)
             obs, rewards, terms, truncs, _ = env.step(dict(zip(agents, actions)))
             total += float(np.mean(list(rewards.values())))
             records.append(base.step_metrics())

@@ -25,7 +25,7 @@ from sb3_hepn.nn.heads import EGNNHead, GNNHead, GraphHead, HEPNHead
 from sb3_hepn.nn.hierarchy import check_partition_arguments
 from sb3_hepn.policies.base import MAPPOPolicy
 from sb3_hepn.policies.mlp import MAPPOMlpPolicy  # noqa: F401  (the old import path, kept for saved models)
-from sb3_hepn.policies.team_critic import TeamCritic
+from sb3_hepn.policies.team_critic import TeamCritic, check_team_rows
 
 __all__ = ["GraphPolicy", "HEPNPolicy", "EGNNPolicy", "GNNPolicy"]
 
@@ -169,6 +169,23 @@ class HEPNPolicy(GraphPolicy):
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
     @th.no_grad()
+    def team_clusters(self, obs: th.Tensor) -> th.Tensor:
+        """The cluster of every agent of each team state: the argmax of the team critic's soft
+        assignment over the team graph (one graph per team, so the labels are shared by the team).
+
+        :param obs: observation rows of whole teams, in agent order (row ``k * N + a``: agent ``a``)
+        :return: ``(T, N)`` cluster indices
+        :raises ValueError: the critic is not a team critic (``team_critic=False``)
+        """
+        if not isinstance(self.critic, TeamCritic):
+            raise ValueError("team_clusters reads the team critic's assignment: the policy has team_critic=False")
+        n = self.critic.team_size
+        with th.no_grad():
+            part = self._features(obs)[:, self._critic_slice]
+            check_team_rows(part, self.critic.layout, n)
+            P = self.critic.network.network.assignment(*self.critic.graph(part[::n]))
+        return P[:, :n].argmax(-1)
+
     def partition_diagnostics(self, obs: th.Tensor, seed: int = 0) -> dict[str, float]:
         """What the actor's assignment learned on observation rows ``obs`` (no gradients):
         :meth:`~sb3_hepn.nn.heads.HEPNHead.partition_diagnostics` (the loss terms of

@@ -119,6 +119,11 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean")
     ev.add_argument("--gif", help="write the first episode as a GIF")
     ev.add_argument(
+        "--gif-clusters",
+        action="store_true",
+        help="with --gif: colour each agent by its cluster in the HEPN policy's team assignment",
+    )
+    ev.add_argument(
         "--safe", action="store_true", help="never unpickle the zip: rebuild from config.yml, load tensors only"
     )
     ev.add_argument("--out", help="JSON output (default: eval.json beside the model)")
@@ -214,7 +219,11 @@ def cmd_eval(args) -> None:
         check_output(args.gif, "--gif", "gif", inputs)
         if _same_output(args.gif, out):
             raise UsageError(f"--gif {args.gif}: the same file as --out")
+    if args.gif_clusters and args.gif is None:
+        raise UsageError("--gif-clusters colours the agents of --gif: give --gif too")
     model, run = load_model(model_path, safe=args.safe)
+    if args.gif_clusters and not (hasattr(model.policy, "team_clusters") and model.policy.team_critic):
+        raise UsageError(f"--gif-clusters: {type(model.policy).__name__} has no team clusters (HEPN's team critic has)")
     env_kwargs = run.get("env_kwargs")
     if changes:  # the same weights on another team size or start region (zero-shot transfer)
         model, env_kwargs = with_env_kwargs(model, run, changes, model_path.parent)
@@ -233,6 +242,7 @@ def cmd_eval(args) -> None:
         deterministic=not args.stochastic,
         seed=args.seed,
         gif=args.gif,
+        gif_clusters=args.gif_clusters,
     )
     summary.update(model=str(model_path), algo=run["algo"], safe=args.safe, env_kwargs=env_kwargs)
     write_json(summary, out)
