@@ -37,6 +37,17 @@ def _config(tmp_path, task="rendezvous", algo="hepn", **changes):
     return path
 
 
+def _start_training(args: list[str]) -> subprocess.Popen:
+    """``python -m sb3_hepn <args>`` in the background, its output discarded (a run to kill)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+
+
 def _cli(*args, cwd=ROOT, timeout=300, env=None):
     return subprocess.run(
         [sys.executable, "-m", "sb3_hepn", *args],
@@ -110,25 +121,8 @@ def test_mlp_train_and_task_metrics(tmp_path, task, metrics):
 
 def test_kill_mid_run_then_resume(tmp_path):
     config = _config(tmp_path, n_timesteps=1920)
-    args = [
-        "train",
-        "--task",
-        "rendezvous",
-        "--config",
-        str(config),
-        "--runs",
-        str(tmp_path / "runs"),
-        "--checkpoint-every",
-        "192",
-        "--no-progress",
-    ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sb3_hepn", *args],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
+    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs")]
+    proc = _start_training([*args, "--checkpoint-every", "192", "--no-progress"])
     ckpts = tmp_path / "runs" / "rendezvous" / "hepn_seed0" / "checkpoints"
     deadline = time.time() + 240
     while time.time() < deadline and len(list(ckpts.glob("ckpt_*.zip"))) < 2:

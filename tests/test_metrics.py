@@ -13,6 +13,9 @@ from sb3_hepn.common.evaluation import _stack, evaluate
 DT = 0.1
 Policy = Callable[[int, np.ndarray], np.ndarray]
 
+#: the keys every evaluation summary holds, besides the task's own metrics
+EVALUATION_KEYS = ("task", "episodes", "deterministic", "team_return_mean", "team_return_std", "episode_length_mean")
+
 
 def _play(env, act: Policy, seed: int = 0, options: dict | None = None):
     """Play one episode with ``act(step, observation_rows) -> (N, 2)`` actions.
@@ -269,12 +272,7 @@ def test_evaluate_chasing_a_static_prey_matches_hand_computed_captures():
         lengths.append(t_capture)
         returns.append(-distances.sum())
     assert set(summary) == {
-        "task",
-        "episodes",
-        "deterministic",
-        "team_return_mean",
-        "team_return_std",
-        "episode_length_mean",
+        *EVALUATION_KEYS,
         "capture_rate",
         "final_prey_distance_mean",
         "min_prey_distance_mean",
@@ -322,12 +320,7 @@ def test_evaluate_summarises_the_task_hooks(task):
     metrics = [m for _, m, _, _ in episodes]
     returns = [r for _, _, r, _ in episodes]
     assert set(summary) == {
-        "task",
-        "episodes",
-        "deterministic",
-        "team_return_mean",
-        "team_return_std",
-        "episode_length_mean",
+        *EVALUATION_KEYS,
         *SUMMARY_NAMES[task].values(),
         "reference_return_mean",
         "random_return_mean",

@@ -160,26 +160,13 @@ def test_reactive_assign_and_go_acts_on_what_each_agent_sees(rng) -> None:
             positions[j] = _unseen(rng, positions[me], env.visual_range)
         for o in np.flatnonzero(np.linalg.norm(obstacles - positions[me], axis=1) > env.visual_range):
             obstacles[o] = _unseen(rng, positions[me], env.visual_range)
-        env.reset(
-            seed=0,
-            options={
-                "agent_positions": positions,
-                "pool_positions": env.pool_positions,
-                "obstacle_positions": obstacles,
-            },
-        )
+        options = {"pool_positions": env.pool_positions, "obstacle_positions": obstacles}
+        env.reset(seed=0, options={**options, "agent_positions": positions})
         np.testing.assert_array_equal(ReactiveAssignAndGo().act(env)[me], before)
         seen = np.flatnonzero(~away & (np.arange(n) != me))
         if len(seen):  # one it sees moves to a pool: its plan (so its command) may change
             positions[seen[0]] = env.pool_positions[0]
-            env.reset(
-                seed=0,
-                options={
-                    "agent_positions": positions,
-                    "pool_positions": env.pool_positions,
-                    "obstacle_positions": obstacles,
-                },
-            )
+            env.reset(seed=0, options={**options, "agent_positions": positions})
             changed += not np.array_equal(ReactiveAssignAndGo().act(env)[me], before)
     assert changed > 10
 

@@ -35,7 +35,7 @@ from sb3_hepn.run.run_files import (
     write_config,
 )
 from sb3_hepn.run.training import StopRequest, TeamReturnLogger, TrainingInterrupted, train
-from tests.test_cli import ROOT, TINY, _config
+from tests.test_cli import ROOT, TINY, _config, _start_training
 
 #: agent-steps of one rollout (one update) of TINY: copies x agents x n_steps
 ROLLOUT = TINY["n_envs"] * TINY["env_kwargs"]["n_agents"] * TINY["n_steps"]
@@ -157,25 +157,9 @@ def test_resume_with_no_readable_checkpoint_is_one_line_exit_2(finished_run, tmp
 def test_kill_9_then_resume_has_every_episode_once(tmp_path):
     n = 10 * ROLLOUT
     config = _config(tmp_path, n_timesteps=n)
-    args = [
-        "train",
-        "--task",
-        "rendezvous",
-        "--config",
-        str(config),
-        "--runs",
-        str(tmp_path / "runs"),
-        "--checkpoint-every",
-        str(2 * ROLLOUT),
-        "--no-progress",
-    ]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sb3_hepn", *args],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
+    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs")]
+    args += ["--checkpoint-every", str(2 * ROLLOUT), "--no-progress"]
+    proc = _start_training(args)
     run = run_directory(tmp_path / "runs", "rendezvous", "hepn", 0)
     deadline = time.time() + 240
     try:
