@@ -85,6 +85,27 @@ def _real_array(name: str, value: Any, max_abs: float = math.inf) -> np.ndarray:
     return array
 
 
+#: the largest pre-squash component before :func:`_radial_tanh` (its norm stays finite)
+_PRE_SQUASH_LIMIT = 1e150
+
+
+def _radial_tanh(u: np.ndarray, radius: float) -> np.ndarray:
+    """``radius * tanh(|u| / radius) * u / |u|`` per row (``RadialSquashedGaussian``'s map), in numpy."""
+    u = np.clip(u, -_PRE_SQUASH_LIMIT, _PRE_SQUASH_LIMIT)
+    norm = np.linalg.norm(u, axis=-1, keepdims=True)
+    safe = np.where(norm > 0, norm, 1.0)
+    return (radius * np.tanh(safe / radius)) * (u / safe)
+
+
+def _radial_atanh(a: np.ndarray, radius: float) -> np.ndarray:
+    """The inverse of :func:`_radial_tanh`, with ``|a| / radius`` clamped to ``1 - eps`` of float32
+    (the actor's outputs are float32)."""
+    norm = np.linalg.norm(a, axis=-1, keepdims=True)
+    safe = np.where(norm > 0, norm, 1.0)
+    y = np.minimum(safe / radius, 1.0 - np.finfo(np.float32).eps)
+    return (radius * np.arctanh(y)) * (a / safe)
+
+
 def _meta_json(path: str | Path, meta: dict[str, str], key: str, kind: type) -> Any:
     """The JSON value of ``sb3_hepn.<key>``, of type ``kind``.
 
@@ -140,7 +161,12 @@ class Controller:
         function (read from a torch policy otherwise)
     :param initial_heading: heading of stopped robots before any memory
     :param seed: seed of the noise for ``deterministic=False``
-    :raises ValueError: a ``log_std`` that is not finite, or neither one value nor one per action axis
+    :param action_squash: when ``policy`` is a function: ``"radial_tanh"`` if its outputs are
+        the squashed means ``f(mean)`` of a policy trained with ``action_squash`` (as
+        :meth:`from_onnx` reads it from the file), so that ``deterministic=False`` draws
+        ``f(f^{-1}(action) + noise)``; read from a torch policy otherwise
+    :raises ValueError: a ``log_std`` that is not finite, or neither one value nor one per action
+        axis; an ``action_squash`` that is unknown, or with an action box that is not ``[-v, v]^n``
     """
 
     #: the largest magnitude of a velocity or heading value: the envs' own limit on any finite
@@ -157,6 +183,7 @@ class Controller:
         log_std: float | np.ndarray | None = None,
         initial_heading: tuple[float, float] = (1.0, 0.0),
         seed: int | None = None,
+        action_squash: str | None = None,
     ) -> None:
         self.env = _base_env(env)
         self.layout = self.env.observation_layout
@@ -176,8 +203,16 @@ class Controller:
                     f"{self.layout.size} vs {self.policy.layout.actor.size} values; slots {self.layout.slot_types} "
                     f"vs {self.policy.layout.actor.slot_types}): build it with the training env_kwargs"
                 )
-            self._actor = torch_actor(self.policy)
+            self._actor = torch_actor(self.policy)  # the deterministic action: squashed with action_squash
             log_std = self.policy.log_std.detach().cpu().numpy()
+            action_squash = self.policy.action_squash
+        self.action_squash = action_squash
+        if action_squash is not None:
+            if action_squash != "radial_tanh":
+                raise ValueError(f"action_squash must be None or 'radial_tanh', got {action_squash!r}")
+            radius = float(self.high.flat[0])
+            if not (np.all(self.high == radius) and np.all(self.low == -self.high) and radius > 0):
+                raise ValueError(f"action_squash: needs an action box [-v, v]^n, got {self.low} to {self.high}")
         self.log_std = None
         if log_std is not None:
             self.log_std = _real_array("log_std", log_std)
@@ -322,6 +357,8 @@ class Controller:
                 )
         if "log_std" not in kwargs and "log_std" in meta:
             kwargs["log_std"] = np.asarray(_meta_json(path, meta, "log_std", list))
+        if "action_squash" not in kwargs and "action_squash" in meta:
+            kwargs["action_squash"] = meta["action_squash"]
 
         def run(rows: np.ndarray) -> np.ndarray:
             return session.run(["action"], {"observation": np.ascontiguousarray(rows, dtype=np.float32)})[0]
@@ -423,7 +460,8 @@ class Controller:
         :param agent_velocities: ``(N, 2)`` current velocities (measured, or the last commands)
         :param agent_headings: ``(N, 2)`` headings of stopped robots (see the class docstring);
             ``None``: the remembered ones
-        :param deterministic: the mean action (default) or a sample of the Gaussian policy
+        :param deterministic: the mean action (default; squashed with ``action_squash``) or a
+            sample of the Gaussian policy (of its squash with ``action_squash``)
         :return: finite float32 commands inside the action box
         :raises ValueError: ``None``, a complex, non-numeric, wrongly shaped or non-finite array, a
             position of norm beyond :attr:`max_position` or a velocity or heading beyond
@@ -449,9 +487,14 @@ class Controller:
         if not deterministic:
             if self.log_std is None:
                 raise ValueError("deterministic=False needs log_std (give it to the Controller)")
+            squash = None if self.action_squash is None else float(self.high.flat[0])
+            if squash is not None:  # the noise acts before the squash: back to the Gaussian's space
+                action = _radial_atanh(action, squash)
             with np.errstate(over="ignore", invalid="ignore"):  # a huge std: infinite noise, clipped below
                 noise = np.exp(self.log_std) * self._rng.standard_normal(action.shape)
                 action = action + np.nan_to_num(noise, nan=0.0, posinf=np.inf, neginf=-np.inf)  # inf * 0
+            if squash is not None:
+                action = _radial_tanh(action, squash)
         return np.clip(action, self.low, self.high).astype(np.float32)
 
     __call__ = act

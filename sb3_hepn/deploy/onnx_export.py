@@ -11,7 +11,9 @@ Exported graph: input ``"observation"`` ``(B, layout.actor.size)`` float32 (the 
 the observation rows, i.e. ``env.observation_rows``), output ``"action"`` ``(B, 2)``
 float32, with a dynamic batch axis ``B``. By default the output is the **raw** Gaussian mean,
 which may lie outside the action box (the envs clip commands to the box, and so does the
-Controller); ``clip=True`` clamps it to the action space's bounds inside the graph.
+Controller); ``clip=True`` clamps it to the action space's bounds inside the graph. A policy
+with ``action_squash`` exports its deterministic action, the squashed mean ``f(mean)`` (inside
+the disc of radius ``v_max``), and records the squash in ``sb3_hepn.action_squash``.
 
 **Identity and integrity.** Every file records what it is for in its ``metadata_props``
 (prefixed ``sb3_hepn.``): the observation layout's slot types (``layout``), and, where the
@@ -82,14 +84,15 @@ def as_policy(model_or_policy: Any):
 
 
 def torch_actor(policy) -> Callable[[np.ndarray], np.ndarray]:
-    """``local rows (B, D) -> mean actions (B, act_dim)`` of a torch policy, in eval mode, no grad."""
+    """``local rows (B, D) -> deterministic actions (B, act_dim)`` of a torch policy (the means, squashed
+    with ``action_squash``), in eval mode, no grad."""
     import torch as th
 
     def run(rows: np.ndarray) -> np.ndarray:
         policy.set_training_mode(False)
         with th.no_grad():
             x = th.as_tensor(np.asarray(rows, dtype=np.float32), device=policy.device)
-            return policy.actor(x).cpu().numpy()
+            return policy.squash_actions(policy.actor(x)).cpu().numpy()
 
     return run
 
@@ -168,13 +171,15 @@ def export_actor_onnx(
 
     The graph maps ``"observation"`` ``(B, layout.actor.size)`` float32, the actor (local) part
     of the observation rows, to ``"action"`` ``(B, act_dim)`` float32, the mean of the policy
-    (its deterministic action). ``B`` is a dynamic axis. Uses torch's TorchScript exporter
-    (``dynamo=False``). The model's ``metadata_props`` record ``sb3_hepn.format``,
+    (its deterministic action; with ``action_squash``, the squashed mean ``f(mean)``). ``B`` is
+    a dynamic axis. Uses torch's TorchScript exporter (``dynamo=False``). The model's
+    ``metadata_props`` record ``sb3_hepn.format``,
     ``sb3_hepn.sha256`` (the file's checksum), ``sb3_hepn.policy`` (class name),
     ``sb3_hepn.actor_size``, ``sb3_hepn.layout`` (the actor layout's ``slot_types`` and
     ``extra_names``, JSON), ``sb3_hepn.action_low`` / ``action_high`` (JSON lists),
-    ``sb3_hepn.log_std`` (for stochastic actions in :class:`Controller`), ``sb3_hepn.clipped``
-    and, when given, ``sb3_hepn.task``, ``sb3_hepn.env_kwargs`` (JSON) and ``sb3_hepn.method``.
+    ``sb3_hepn.log_std`` (for stochastic actions in :class:`Controller`), ``sb3_hepn.clipped``,
+    ``sb3_hepn.action_squash`` (only for a policy with the option) and, when given,
+    ``sb3_hepn.task``, ``sb3_hepn.env_kwargs`` (JSON) and ``sb3_hepn.method``.
 
     The file is written atomically (:func:`trace_to_onnx`): a failed export leaves ``path`` as it was.
 
@@ -203,6 +208,9 @@ def export_actor_onnx(
     path.parent.mkdir(parents=True, exist_ok=True)
     low = np.asarray(policy.action_space.low, dtype=np.float32)
     high = np.asarray(policy.action_space.high, dtype=np.float32)
+    squash = policy.action_squash is not None
+    if squash:
+        identity["action_squash"] = policy.action_squash
 
     class ActorGraph(nn.Module):
         def __init__(self) -> None:
@@ -213,6 +221,8 @@ def export_actor_onnx(
 
         def forward(self, observation: th.Tensor) -> th.Tensor:
             action = self.actor(observation)
+            if squash:  # the deterministic action f(mean)
+                action = policy.squash_actions(action)
             if clip:
                 action = th.minimum(th.maximum(action, self.low), self.high)
             return action
@@ -560,8 +570,8 @@ def check_onnx(
     ``[local | global]`` whose actor part is taken); else ``n`` real rows of ``task`` (resets
     and random steps, :func:`env_observations`); else ``n`` well-formed random rows of the
     policy's layout (:func:`synthetic_observations`), some with absent neighbours. The
-    comparison is with the raw torch mean, or with it clamped to the action box if the graph
-    was exported with ``clip=True``.
+    comparison is with the raw torch mean (squashed with ``action_squash``), or with it clamped
+    to the action box if the graph was exported with ``clip=True``.
 
     :param path: the ``.onnx`` file of :func:`export_actor_onnx`
     :param policy: the model or policy that was exported

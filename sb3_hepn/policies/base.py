@@ -28,9 +28,13 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from envs.layout import ObservationLayout
+from sb3_hepn.policies.distributions import RadialSquashedGaussian
 from sb3_hepn.policies.value_norm import ValueNorm
 
-__all__ = ["MAPPOPolicy", "PolicyEvaluation", "outputs_and_losses"]
+__all__ = ["ACTION_SQUASHES", "MAPPOPolicy", "PolicyEvaluation", "outputs_and_losses"]
+
+#: the values of ``MAPPOPolicy(action_squash=...)`` besides ``None``
+ACTION_SQUASHES = ("radial_tanh",)
 
 #: auxiliary losses of one forward pass by name: unweighted scalars, each a mean over the rows
 AuxiliaryLosses = dict[str, th.Tensor]
@@ -42,7 +46,9 @@ class PolicyEvaluation(NamedTuple):
     values: th.Tensor  #: ``(B, 1)`` the critic's normalised values
     log_prob: th.Tensor  #: ``(B,)`` log-likelihoods of the actions
     entropy: th.Tensor | None  #: ``(B,)`` entropies (``None``: not available in closed form)
-    mean_actions: th.Tensor  #: ``(B, action_dim)`` the Gaussian means (the imitation term's input)
+    #: ``(B, action_dim)`` the deterministic actions, the imitation term's input: the Gaussian means
+    #: (squashed, ``f(mean)``, with ``action_squash``)
+    mean_actions: th.Tensor
     auxiliary_losses: AuxiliaryLosses  #: unweighted; the trainer weights each by name
 
 
@@ -90,7 +96,13 @@ class MAPPOPolicy(ActorCriticPolicy):
 
     **Distribution.** A Gaussian with a state-independent, *isotropic* standard deviation: one
     ``log_std`` of shape ``(1,)`` for all action axes, so that the distribution is equivariant,
-    ``pi(Q a | Q s) = pi(a | s)``, whenever the mean is.
+    ``pi(Q a | Q s) = pi(a | s)``, whenever the mean is. The sampled actions are not bounded:
+    the trainer and :meth:`predict` clip them to the action box per axis, which is not
+    equivariant. ``action_squash="radial_tanh"`` bounds them equivariantly instead:
+    ``a = v tanh(|u| / v) u / |u|`` of the Gaussian sample ``u``, with ``v`` the radius of the
+    action box (:class:`~sb3_hepn.policies.distributions.RadialSquashedGaussian`, exact
+    log-probabilities, no closed-form entropy); every action then lies in the disc of radius
+    ``v``, which the box clipping leaves unchanged, and the deterministic action is ``f(mean)``.
 
     **Values.** :meth:`forward`, :meth:`predict_values` and :meth:`evaluate_actions` return
     de-normalised values (reward units), which GAE and bootstrapping need;
@@ -107,6 +119,10 @@ class MAPPOPolicy(ActorCriticPolicy):
     :param critic_lr_schedule: learning-rate schedule of the critic (default: ``lr_schedule``)
     :param log_std_init: initial value of the shared log standard deviation
     :param use_value_norm: normalise value targets with a running :class:`ValueNorm`
+    :param action_squash: ``None`` (default): the Gaussian's samples, clipped to the box by
+        their users; ``"radial_tanh"``: squash their norm into the disc of radius ``v``
+        (needs a box ``[-v, v]^n``, equal bounds on every axis; not for policies that sample
+        their own actions, such as GCS)
     :param use_sde: leave it unset: gSDE is not supported, and only SB3's own algorithms pass it
         (``stable_baselines3.PPO`` cannot train or load these policies; ``HEPNPPO`` can)
     :param optimizer_class: optimizer of both the actor and the critic
@@ -133,6 +149,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         critic_lr_schedule: Schedule | None = None,
         log_std_init: float = -0.5,
         use_value_norm: bool = True,
+        action_squash: str | None = None,
         use_sde: bool | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -144,6 +161,7 @@ class MAPPOPolicy(ActorCriticPolicy):
                 "critic): train and load it with HEPNPPO (HEPNPPO.load), not with stable_baselines3.PPO or A2C"
             )
         self._check_spaces_and_layout(observation_space, action_space, layout)
+        squash_radius = self._check_action_squash(action_squash, action_space)
         if optimizer_kwargs is None:
             optimizer_kwargs = {"eps": 1e-8, "weight_decay": 0.0} if optimizer_class is th.optim.Adam else {}
         # Deviation from ActorCriticPolicy: its __init__ builds an MLP extractor that we do not
@@ -165,6 +183,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         self._critic_slice = layout.actor_slice if layout.critic is None else layout.critic_slice
         self.log_std_init = float(log_std_init)
         self.use_value_norm = bool(use_value_norm)
+        self.action_squash = action_squash
         self.critic_lr_schedule = lr_schedule if critic_lr_schedule is None else critic_lr_schedule
 
         self.share_features_extractor = True
@@ -174,7 +193,11 @@ class MAPPOPolicy(ActorCriticPolicy):
         self.use_sde = False
         self.dist_kwargs = None
         self.action_dim = int(np.prod(action_space.shape))
-        self.action_dist = DiagGaussianDistribution(self.action_dim)
+        self.action_dist: DiagGaussianDistribution = (
+            DiagGaussianDistribution(self.action_dim)
+            if squash_radius is None
+            else RadialSquashedGaussian(self.action_dim, squash_radius)
+        )
         self._build(lr_schedule)
 
     # ------------------------------------------------------------------ construction
@@ -199,6 +222,43 @@ class MAPPOPolicy(ActorCriticPolicy):
             )
         if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
             raise ValueError(f"MAPPOPolicy needs a 1-D Box action space, got {action_space}")
+
+    #: the methods through which every action of a policy is drawn; a subclass that overrides
+    #: one of them samples its own actions, and ``action_squash`` is refused for it
+    _ACTION_PATHS: ClassVar[tuple[str, ...]] = (
+        "actions_and_log_prob",
+        "evaluate_actions_normalized",
+        "predict_local",
+        "_predict",
+        "_distribution",
+        "get_distribution",
+    )
+
+    @classmethod
+    def _check_action_squash(cls, action_squash: str | None, action_space: spaces.Space) -> float | None:
+        """The squash radius ``v`` of ``action_squash`` (``None`` without a squash).
+
+        :raises ValueError: an unknown squash, a box that is not ``[-v, v]^n``, or a policy
+            class that draws its actions by its own paths
+        """
+        if action_squash is None:
+            return None
+        if action_squash not in ACTION_SQUASHES:
+            raise ValueError(f"action_squash must be None or one of {ACTION_SQUASHES}, got {action_squash!r}")
+        own = [name for name in cls._ACTION_PATHS if getattr(cls, name) is not getattr(MAPPOPolicy, name)]
+        if own:
+            paths = ", ".join(own)
+            raise ValueError(f"action_squash: {cls.__name__} draws its actions itself ({paths}); not supported")
+        assert isinstance(action_space, spaces.Box)  # checked before
+        high = np.asarray(action_space.high, dtype=np.float64)
+        low = np.asarray(action_space.low, dtype=np.float64)
+        radius = float(high.flat[0]) if high.size else 0.0
+        if not (np.all(np.isfinite(high)) and np.all(high == radius) and np.all(low == -high) and radius > 0):
+            raise ValueError(
+                f"action_squash={action_squash!r} needs an action box [-v, v]^n with one v > 0 on every axis, "
+                f"got low={low.tolist()}, high={high.tolist()}"
+            )
+        return radius
 
     def _build_actor_critic(self) -> tuple[nn.Module, nn.Module]:
         """Create ``(actor, critic)`` (see the class docstring) from ``self.layout`` and
@@ -249,6 +309,7 @@ class MAPPOPolicy(ActorCriticPolicy):
             layout=self.layout,
             log_std_init=self.log_std_init,
             use_value_norm=self.use_value_norm,
+            action_squash=self.action_squash,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
         )
@@ -303,6 +364,7 @@ class MAPPOPolicy(ActorCriticPolicy):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         state.pop("last_mean_actions", None)  # kept on the policy by 0.1.0
+        state.setdefault("action_squash", None)  # pickled before the option existed
         super().__setstate__(state)
 
     def _features(self, obs: PyTorchObs) -> th.Tensor:
@@ -353,6 +415,13 @@ class MAPPOPolicy(ActorCriticPolicy):
         # log_std has shape (1,): it broadcasts over every action axis (isotropic std)
         return self.action_dist.proba_distribution(mean_actions, self.log_std)
 
+    def squash_actions(self, mean_actions: th.Tensor) -> th.Tensor:
+        """The deterministic actions of the actor's outputs: ``mean_actions`` itself, or
+        their squash ``f(mean)`` with ``action_squash`` (what the exported actor computes)."""
+        if isinstance(self.action_dist, RadialSquashedGaussian):
+            return self.action_dist.squash(mean_actions)
+        return mean_actions
+
     def auxiliary_loss_weights(self) -> dict[str, float]:
         """The weights of the auxiliary losses that this policy's own arguments set, by name
         (e.g. ESP's ``consistency_coef``); the trainer adds its own (``partition_coef``)."""
@@ -360,13 +429,13 @@ class MAPPOPolicy(ActorCriticPolicy):
 
     # ------------------------------------------------------------------ SB3 entry points
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """Actions (the mean if ``deterministic``), de-normalised values and log-probabilities of
+        """Actions (the deterministic one if ``deterministic``), de-normalised values and log-probabilities of
         observation rows ``obs`` (SB3's rollout entry point)."""
         actions, log_prob = self.actions_and_log_prob(obs, deterministic)
         return actions, self.predict_values(obs), log_prob
 
     def actions_and_log_prob(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
-        """Actions (the mean if ``deterministic``) and their log-probabilities, from the actor
+        """Actions (the deterministic one if ``deterministic``) and their log-probabilities, from the actor
         alone (rollouts defer the critic)."""
         distribution = self.get_distribution(obs)
         actions = distribution.get_actions(deterministic=deterministic)
@@ -395,7 +464,7 @@ class MAPPOPolicy(ActorCriticPolicy):
             values,
             distribution.log_prob(actions),
             distribution.entropy(),
-            mean_actions,
+            self.squash_actions(mean_actions),
             merge_losses(actor_losses, critic_losses),
         )
 
@@ -415,7 +484,7 @@ class MAPPOPolicy(ActorCriticPolicy):
         as :meth:`predict` clips them.
 
         :param observation: local observations
-        :param deterministic: the mean action (default) or a sample
+        :param deterministic: the deterministic action (default; the mean, or its squash) or a sample
         :return: the actions, in the same structure (a dict keyed like ``observation``)
         """
         if isinstance(observation, dict):

@@ -27,6 +27,7 @@ from torch import nn
 
 from envs.scripted import EXPERTS
 from sb3_hepn.nn.hierarchy import PARTITIONS
+from sb3_hepn.policies.base import ACTION_SQUASHES
 
 #: names the configs may use for classes
 ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -182,6 +183,7 @@ POLICY_FIELDS: dict[str, Field] = {
     # MAPPOPolicy
     "log_std_init": Field("float", -20.0, 5.0),
     "use_value_norm": Field("bool"),
+    "action_squash": Field("choice", choices=ACTION_SQUASHES, optional=True),
     "optimizer_class": Field("optimizer"),
     "optimizer_kwargs": Field("optimizer_kwargs", optional=True),
     "normalize_images": Field("bool"),
