@@ -203,6 +203,10 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
         "config": config.to_yaml_dict(),
         "in_dist": evaluate(model, task, config.env_kwargs, episodes=n_eval, seed=10_000 + seed),
     }
+    if callable(getattr(model.policy, "partition_diagnostics", None)):  # what HEPN's partition learned
+        rows = model.rollout_buffer.observations.reshape(-1, model.observation_space.shape[0])
+        rows = torch.as_tensor(rows[:: max(1, len(rows) // 1024)][:1024])  # the last rollout, spread evenly
+        result["partition"] = model.policy.partition_diagnostics(rows)
     if cell["half_plane"]:
         mirrored = dict(config.env_kwargs, spawn_angle=math.pi)
         result["mirrored"] = evaluate(model, task, mirrored, episodes=n_eval, seed=20_000 + seed)

@@ -27,6 +27,9 @@ def test_local_grid_report_and_resume(tmp_path, capsys):
     assert {"normalised_score", "reference_return_mean"} <= set(hepn["transfer"])
     mlp = json.loads((tmp_path / "cells" / "pursuit__N3__mlp__seed0.json").read_text())
     assert "transfer" not in mlp  # the MLP's input size depends on N
+    # what HEPN's partition learned, on its last rollout; the MLP has none
+    assert {"loss", "entropy", "clusters_used", "coherence", "coherence_random"} <= set(hepn["partition"])
+    assert 0 <= hepn["partition"]["entropy"] <= 1 and "partition" not in mlp
     text = learning.report(cells, tmp_path, "tiny")
     assert "## pursuit, N = 3" in text and "| hepn |" in text and "| mlp |" in text
     assert (tmp_path / "learning_pursuit_N3.png").stat().st_size > 0
