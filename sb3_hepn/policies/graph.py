@@ -195,8 +195,9 @@ class HEPNPolicy(GraphPolicy):
         :param obs: observation rows (a sample: ``HEPNPPO`` logs at most 1,024 per update)
         :param seed: seed of the random partition
         """
-        part = self._features(obs)[:, self._actor_slice]
-        return {name: float(value) for name, value in self.actor.partition_diagnostics(part, seed).items()}
+        with th.no_grad():
+            part = self._features(obs)[:, self._actor_slice]
+            return {name: float(value) for name, value in self.actor.partition_diagnostics(part, seed).items()}
 
     def _head(self, layout: GraphLayout, out: str, team: bool = False) -> HEPNHead:
         return HEPNHead(
