@@ -225,13 +225,17 @@ def _transform(X: Tensor, Q: Tensor, t: Tensor) -> Tensor:
     return Xq
 
 
+READOUTS = ("eq17", "neighbours")
+
+
+@pytest.mark.parametrize("readout", READOUTS)
 @pytest.mark.parametrize("reflection", [False, True])
-def test_hepn_actor_equivariant_and_critic_invariant(reflection: bool) -> None:
+def test_hepn_actor_equivariant_and_critic_invariant(reflection: bool, readout: str) -> None:
     X, H, A, mask = random_graph()
     Q = random_orthogonal(2, reflection)
     t = torch.tensor([3.0, -4.0], dtype=torch.float64)
     perm = torch.cat([torch.zeros(1, dtype=torch.long), 1 + torch.randperm(M - 1)])
-    actor, critic = make_hepn("action"), make_hepn("value", seed=1)
+    actor, critic = make_hepn("action", readout=readout), make_hepn("value", seed=1, readout=readout)
     o, c = actor(X, H, A, mask, readout_nodes=None), critic(X, H, A, mask)
     assert o.action.abs().max() > 1e-2
     XL, _ = actor.egn_low(X, actor.embed(actor.norm(H)), A, mask)
@@ -257,11 +261,12 @@ def test_hepn_actor_equivariant_and_critic_invariant(reflection: bool) -> None:
     torch.testing.assert_close(o3.partition_loss, o.partition_loss, rtol=1e-9, atol=1e-9)
 
 
-def test_hepn_float32_matches_float64() -> None:
+@pytest.mark.parametrize("readout", READOUTS)
+def test_hepn_float32_matches_float64(readout: str) -> None:
     X, H, A, mask = random_graph()
     Q = random_orthogonal(2, True)
-    actor64 = make_hepn("action")
-    actor32 = make_hepn("action", dtype=torch.float32)
+    actor64 = make_hepn("action", readout=readout)
+    actor32 = make_hepn("action", dtype=torch.float32, readout=readout)
     ref = actor64(rotate(X, Q), H, A, mask).action
     out = actor32(rotate(X, Q).float(), H.float(), A.float(), mask).action
     out_eq = rotate(actor32(X.float(), H.float(), A.float(), mask).action.double(), Q)
@@ -270,10 +275,11 @@ def test_hepn_float32_matches_float64() -> None:
     assert ((out_eq - ref).norm(dim=-1) / scale).max() < 1e-4
 
 
+@pytest.mark.parametrize("readout", READOUTS)
 @pytest.mark.parametrize("out", ["action", "value"])
-def test_hepn_absent_slots_have_no_influence(out: str) -> None:
+def test_hepn_absent_slots_have_no_influence(out: str, readout: str) -> None:
     X, H, A, mask = random_graph(dtype=torch.float32)
-    model = make_hepn(out, dtype=torch.float32)
+    model = make_hepn(out, dtype=torch.float32, readout=readout)
     Xg, Hg = fill_absent_with_garbage(X, H, mask)
     o1, o2 = model(X, H, A, mask, readout_nodes=None), model(Xg, Hg, A, mask, readout_nodes=None)
     for a, b in zip(o1, o2):
@@ -287,11 +293,12 @@ def test_hepn_sum_pooling_is_orthogonal_equivariant() -> None:
     torch.testing.assert_close(actor(rotate(X, Q), H, A, mask).action, rotate(actor(X, H, A, mask).action, Q))
 
 
-def test_hepn_q_head_invariant() -> None:
+@pytest.mark.parametrize("readout", READOUTS)
+def test_hepn_q_head_invariant(readout: str) -> None:
     X, H, A, mask = random_graph()
     Q = random_orthogonal(2, True)
     a = torch.randn(B, 2, dtype=torch.float64)
-    qnet = make_hepn("q")
+    qnet = make_hepn("q", readout=readout)
     q1 = qnet(X, H, A, mask, action=a).value
     q2 = qnet(rotate(X, Q), H, A, mask, action=rotate(a, Q)).value
     assert q1.shape == (B, 1)
@@ -299,11 +306,12 @@ def test_hepn_q_head_invariant() -> None:
     torch.testing.assert_close(qnet.q_value(qnet(X, H, A, mask, action=a).h_out, a), q1)
 
 
+@pytest.mark.parametrize("readout", READOUTS)
 @pytest.mark.parametrize("out", ["action", "value", "q"])
-def test_gradients_reach_every_parameter(out: str) -> None:
+def test_gradients_reach_every_parameter(out: str, readout: str) -> None:
     X, H, A, mask = random_graph(dtype=torch.float32)
     torch.manual_seed(13)
-    model = HEPN(F, HID, n_clusters=K, out=out)  # default (small) phi_x initialisation
+    model = HEPN(F, HID, n_clusters=K, out=out, readout=readout)  # default (small) phi_x initialisation
     a = torch.randn(B, 2)
     o = model(X, H, A, mask, action=a if out == "q" else None)
     head = o.action if out == "action" else o.value

@@ -27,6 +27,7 @@ GRAPH_POLICIES = [
     ("EGNNPolicy", {}),
     ("GNNPolicy", {}),
     ("HEPNPolicy", dict(mean_radius=1.0, use_sin=True)),
+    ("HEPNPolicy", dict(readout="neighbours", partition="knn_mincut")),
 ]
 SMALL = dict(hidden_dim=16, message_dim=8)
 

@@ -17,6 +17,7 @@ pursuit_v0:
   hepn: {}                        # HEPNPolicy: hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters
   hepn-nopart: {}                 # the same without the partition loss (the ablation)
   hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
+  hepn-nbr: {}                    # HEPN with the kNN cut and the flat EGN's neighbour readout (clusters added)
   hepn-task: {}                   # HEPN with the normalised cut on the task's links (agent-pool, agent-prey)
   egnn: {}                        # one EGN layer, HEPN's low level without the hierarchy
   gnn: {}                         # two message-passing layers on raw coordinates

@@ -20,15 +20,7 @@ import torch as th
 from torch import Tensor, nn
 
 from envs.layout import GraphLayout
-from sb3_hepn.nn.egn import (
-    EGN,
-    MPNNLayer,
-    channel_pair_products,
-    init_split_linear,
-    mask_graph,
-    split_first_layer,
-    weighted_mean,
-)
+from sb3_hepn.nn.egn import EGN, MPNNLayer, mask_graph
 from sb3_hepn.nn.graph import Graph, node_feature_dim, node_type_indices, observation_to_graph
 from sb3_hepn.nn.hepn import HEPN
 from sb3_hepn.nn.hierarchy import (
@@ -38,6 +30,7 @@ from sb3_hepn.nn.hierarchy import (
     random_partition_like,
     spatial_coherence,
 )
+from sb3_hepn.nn.readout import NeighbourReadout
 
 OUTS = ("action", "value")
 
@@ -178,24 +171,12 @@ class EGNNHead(GraphHead):
 
         h^(0)        = Linear(LayerNorm(H))                  (invariant scalars only)
         X^(L), H^(L) = EGN(X^(0), h^(0), A)                  n_layers EGN layers, as HEPN's
-        r_ij  = X_j^(L) - X_i^(L)                            (C, n) per neighbour j of node i
-        m_ij  = psi_e(h_i^(L), h_j^(L), Gram(r_ij), a_ij)    messages to the readout nodes only
-        m_i   = sum_j a_ij m_ij / sum_j a_ij
-        Xhat  = X_i^(L) - X_i^(0)                            the node's coordinate update (C, n)
-        s     = phi_o(Gram[Xhat, v_i], h_i^(L), m_i)
+        out          = NeighbourReadout(X^(L), H^(L), A, basis=[X_i^(L) - X_i^(0), v_i])
 
-    Actor (``out="action"``)::
-
-        a = sum_j a_ij sum_c psi_x(m_ij)_c r_ij,c / sum_j a_ij  +  sum_c s_c Xhat_c  +  s_C v_i
-
-    with ``s`` of size C + 1 and ``v_i`` the node's input velocity. Critic (``out="value"``):
-    ``s`` is a hidden-size vector (``phi_o`` ends in SiLU), ``V = Linear(s)``.
-
-    Exactly O(2)-equivariant: every vector term (``r_ij``, ``Xhat``, ``v_i``) is a difference of
-    equivariant positions or a velocity, each multiplied by a scalar built from invariants only;
-    translations cancel in the differences; the neighbour term is a mean over ``j``, so
-    permuting the other slots changes nothing. The neighbour term keeps the action informative
-    for an ego at the origin, where ``X^(L)_0 - X^(0)_0`` alone starts near 0 (phi_x's 1e-3 init).
+    :class:`~sb3_hepn.nn.readout.NeighbourReadout` sends one more message round to the readout
+    nodes; the actor's action is its neighbour term plus a combination of the node's coordinate
+    update and its input velocity ``v_i``; the critic's value ``phi_v`` of its invariant features.
+    Exactly O(2)-equivariant (actor) and invariant (critic).
 
     :param layout: the graph part this head reads
     :param out: ``"action"`` or ``"value"``
@@ -234,42 +215,27 @@ class EGNNHead(GraphHead):
             coord_hidden_dim=coord_hidden_dim,
             message_dim=message_dim,
         )
-        self.register_buffer("pairs", th.triu_indices(n_channels, n_channels), persistent=False)
-        self.register_buffer("ego_pairs", th.triu_indices(n_channels + 1, n_channels + 1), persistent=False)
-        edge_in = self.pairs.shape[1] + 1
-        # messages to the readout nodes: first layer u_i h_i + u_j h_j + u_e e_ij
-        self.u_i = nn.Linear(hidden_dim, message_dim)
-        self.u_j = nn.Linear(hidden_dim, message_dim, bias=False)
-        self.u_e = nn.Linear(edge_in, message_dim, bias=False)
-        init_split_linear((self.u_i, self.u_j, self.u_e), 2 * hidden_dim + edge_in)
-        self.psi_e = nn.Sequential(nn.SiLU(), nn.Linear(message_dim, message_dim), nn.SiLU())
-        readout_in = self.ego_pairs.shape[1] + hidden_dim + message_dim
-        self.psi_x = nn.Linear(message_dim, n_channels) if out == "action" else None
-        if out == "action":
-            self.phi_o = nn.Sequential(
-                nn.Linear(readout_in, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, n_channels + 1)
-            )
-        else:
-            self.phi_o = nn.Sequential(
-                nn.Linear(readout_in, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU()
-            )
-        self.phi_v = nn.Linear(hidden_dim, 1) if out == "value" else None
+        # basis [Xhat, v]: the node's coordinate update and its input velocity
+        self.readout = NeighbourReadout(hidden_dim, message_dim, n_channels, n_channels + 1, out=out)
+        self._register_load_state_dict_pre_hook(_readout_keys_hook)
 
     def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:
         X0, H, A, mask = graph
-        R = n_readout
         XL, HL = self.egn(X0, self.embed(self.norm(H)), A, mask)
-        r = XL[:, None] - XL[:, :R, None]  # (B, R, M, C, n)
-        w = A[:, :R]  # (B, R, M), 0 on i=j and if absent
-        e = th.cat([channel_pair_products(r, self.pairs), w[..., None]], -1)
-        m = self.psi_e(split_first_layer(self.u_i, self.u_j, self.u_e, HL[:, :R], HL, e))  # (B, R, M, msg)
-        xhat = XL[:, :R] - X0[:, :R]  # (B, R, C, n)
-        basis = th.cat([xhat, X0[:, :R, 1:2]], 2)  # (B, R, C+1, n) with the velocity
-        s = self.phi_o(th.cat([channel_pair_products(basis, self.ego_pairs), HL[:, :R], weighted_mean(w, m)], -1))
-        if self.phi_v is not None:
-            return self.phi_v(s)
-        neighbours = weighted_mean(w, (self.psi_x(m)[..., None] * r).sum(3))  # (B, R, n)
-        return neighbours + (s[..., None] * basis).sum(2)
+        R = n_readout
+        basis = th.cat([XL[:, :R] - X0[:, :R], X0[:, :R, 1:2]], 2)  # (B, R, C+1, n)
+        return self.readout(XL, HL, A, basis)
+
+
+#: the readout's parameters, which EGNNHead held itself before :class:`NeighbourReadout`
+_READOUT_PARAMETERS = ("u_i.", "u_j.", "u_e.", "psi_e.", "psi_x.", "phi_o.", "phi_v.")
+
+
+def _readout_keys_hook(state_dict: dict, prefix: str, *args) -> None:
+    """Load a state dict saved before the readout moved into ``EGNNHead.readout`` (same tensors)."""
+    for key in [k for k in state_dict if k.startswith(prefix)]:
+        if key[len(prefix) :].startswith(_READOUT_PARAMETERS):
+            state_dict[prefix + "readout." + key[len(prefix) :]] = state_dict.pop(key)
 
 
 class GNNHead(GraphHead):

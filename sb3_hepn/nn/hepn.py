@@ -14,6 +14,16 @@
 
 with ``Xhat = X^(L) - X^(0)`` and ``Xhat_map = X_map - X^(0)``.
 
+``readout="neighbours"`` replaces Eq. 16 and 17 by the flat EGN's readout
+(:class:`~sb3_hepn.nn.readout.NeighbourReadout`) on the low-level graph, with the remapped
+clusters as more basis vectors and scalars::
+
+    a = mean_j sum_c psi_x(m_ij)_c (X_j,c^(L) - X_i,c^(L))  +  sum_b s_b [Xhat, v, Xhat_map]_b
+
+Eq. 17 alone puts the action in the span of ``Xhat_map``, the ego's soft mix of cluster
+centroids: with K clusters, the command can point only where the clusters the ego belongs to
+are. The neighbour readout keeps every direction the flat EGN has and adds the hierarchy's.
+
 Decisions (where the paper leaves room; docs/method.md, "What is reconstructed"):
 
 - the heads are evaluated at node 0 (the ego) only, unless ``readout_nodes`` asks for more
@@ -48,8 +58,11 @@ from sb3_hepn.nn.hierarchy import (
     partition_loss_terms,
     remap,
 )
+from sb3_hepn.nn.readout import NeighbourReadout
 
 OUTPUTS = ("action", "value", "q")
+#: the heads: Eq. 16 and 17 (the paper's), or the flat EGN's neighbour readout with the clusters added
+READOUTS = ("eq17", "neighbours")
 
 
 class ActionModule(nn.Module):
@@ -114,7 +127,7 @@ class HEPNOutput(NamedTuple):
 
     action: Tensor | None  # (B, n) actor mean (out="action")
     value: Tensor | None  # (B, 1) V (out="value") or Q (out="q") at node 0
-    h_out: Tensor  # (B, out_dim) Eq. 16 features at the ego
+    h_out: Tensor | None  # (B, out_dim) Eq. 16 features at the ego (None: readout="neighbours", out="action")
     P: Tensor  # (B, M, K) soft assignment
     partition_loss: Tensor | None  # () mean over the batch (None when not computed)
     partition_loss_per_graph: Tensor | None  # (B,)
@@ -141,6 +154,9 @@ class HEPN(nn.Module):
         ``"none"`` (:mod:`sb3_hepn.nn.hierarchy`)
     :param partition_k: neighbours per node of the kNN graph (``"knn_mincut"``, ``"task"``'s fallback)
     :param assignment_temperature: T of ``P = softmax(phi_p(H) / T)`` (1.0: the plain softmax)
+    :param readout: the heads, one of :data:`READOUTS`: ``"eq17"`` (Eq. 16 and 17, default) or
+        ``"neighbours"`` (:class:`~sb3_hepn.nn.readout.NeighbourReadout` on the low-level graph,
+        basis ``[Xhat, v, Xhat_map]``, extra scalars ``H_map``)
     :param coord_init_gain: xavier gain of the phi_x last layers
     :param coord_hidden_dim: hidden width of the phi_x MLPs (None: ``message_dim``)
     :param message_dim: width of the edge messages and edge MLPs (None: ``hidden_dim``, as
@@ -165,10 +181,13 @@ class HEPN(nn.Module):
         partition: str = "gaussian",
         partition_k: int = 2,
         assignment_temperature: float = 1.0,
+        readout: str = "eq17",
     ) -> None:
         super().__init__()
         if out not in OUTPUTS:
             raise ValueError(f"out must be one of {OUTPUTS}, got {out!r}")
+        if readout not in READOUTS:
+            raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
         check_partition_arguments(partition, partition_k, assignment_temperature)
         self.out, self.sigma, self.beta = out, sigma, beta
         self.partition, self.partition_k = partition, partition_k
@@ -178,11 +197,23 @@ class HEPN(nn.Module):
         self.egn_low = EGN(hidden_dim, n_layers, n_channels, **coord)
         self.ecm = EquivariantClusterModule(hidden_dim, n_clusters, pooling, temperature=float(assignment_temperature))
         self.egn_high = EGN(hidden_dim, n_high_layers, n_channels, **coord)
-        if out == "action":
+        self.readout = readout
+        self.action_module = self.neighbour_readout = self.phi_v = None
+        if readout == "neighbours":
+            self.neighbour_readout = NeighbourReadout(
+                hidden_dim,
+                message_dim or hidden_dim,
+                n_channels,
+                2 * n_channels + 1,  # [Xhat, v, Xhat_map]
+                extra_dim=hidden_dim,  # H_map
+                out="action" if out == "action" else "value",
+                value_head=out == "value",
+            )
+        elif out == "action":
             self.action_module = ActionModule(hidden_dim, n_channels, n_channels)
         else:
             self.action_module = ActionModule(hidden_dim, n_channels, hidden_dim, out_act=True)
-        self.phi_v = nn.Linear(hidden_dim, 1) if out == "value" else None
+            self.phi_v = nn.Linear(hidden_dim, 1) if out == "value" else None
         self.q_head = QHead(hidden_dim) if out == "q" else None
 
     def forward(
@@ -225,21 +256,28 @@ class HEPN(nn.Module):
             part = cut + self.beta * orth
         # heads at the readout nodes only (the ego, or every agent of a team graph)
         sl = slice(0, readout_nodes)
-        H_out = self.action_module(Xhat[:, sl], Xhat_map[:, sl], HL[:, sl], H_map[:, sl])
-        act = value = node_action = node_value = None
+        node_action = node_value = H_out = None
+        if self.neighbour_readout is not None:
+            basis = torch.cat([Xhat[:, sl], X0[:, sl, 1:2], Xhat_map[:, sl]], 2)
+            y = self.neighbour_readout(XL, HL, A, basis, H_map[:, sl])
+            node_action, node_value, H_out = (y, None, None) if self.out == "action" else (None, y, y)
+        else:
+            H_out = self.action_module(Xhat[:, sl], Xhat_map[:, sl], HL[:, sl], H_map[:, sl])
+            if self.out == "action":
+                node_action = equivariant_action(Xhat_map[:, sl], H_out)
+            elif self.out == "value":
+                node_value = self.phi_v(H_out)
+        act = value = None
         if self.out == "action":
-            node_action = equivariant_action(Xhat_map[:, sl], H_out)
             act = node_action[:, 0]
         elif self.out == "value":
-            node_value = self.phi_v(H_out)
             value = node_value[:, 0]
         else:
             if action is None:
                 raise ValueError("out='q' needs the action")
             value = self.q_head(H_out[:, 0], action)
-        return HEPNOutput(
-            act, value, H_out[:, 0], g.P, None if part is None else part.mean(), part, node_action, node_value
-        )
+        h_out = None if H_out is None else H_out[:, 0]
+        return HEPNOutput(act, value, h_out, g.P, None if part is None else part.mean(), part, node_action, node_value)
 
     def low_level(self, X: Tensor, H: Tensor, A: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """Mask the graph and run the low-level EGN: ``X^(0), A, mask, X^(L), H^(L)``."""

@@ -22,6 +22,7 @@ from torch import nn
 
 from envs.layout import GraphLayout, ObservationLayout
 from sb3_hepn.nn.heads import EGNNHead, GNNHead, GraphHead, HEPNHead
+from sb3_hepn.nn.hepn import READOUTS
 from sb3_hepn.nn.hierarchy import check_partition_arguments
 from sb3_hepn.policies.base import MAPPOPolicy
 from sb3_hepn.policies.mlp import MAPPOMlpPolicy  # noqa: F401  (the old import path, kept for saved models)
@@ -138,6 +139,10 @@ class HEPNPolicy(GraphPolicy):
         - ``"none"``: no partition loss (the policy returns none; ``P`` learns from PPO alone)
     :param partition_k: neighbours per node of the kNN graph (``"knn_mincut"``, ``"task"``)
     :param assignment_temperature: T of the soft assignment ``softmax(phi_p(H) / T)`` (1.0: the original)
+    :param readout: the heads (:data:`~sb3_hepn.nn.hepn.READOUTS`): ``"eq17"`` (Eq. 16 and 17, the
+        paper's; the action lies in the span of the ego's remapped cluster centroids) or
+        ``"neighbours"`` (the flat EGN's neighbour readout on the low-level graph, with the remapped
+        clusters as more basis vectors: every direction EGNN can command, and the hierarchy's)
     :param kwargs: the shared graph arguments of :class:`GraphPolicy` (``hidden_dim=64``,
         ``n_layers=1``: EGN layers before the cluster module, ``message_dim=16``, ``use_sin``,
         ``team_critic``) and those of :class:`~sb3_hepn.policies.base.MAPPOPolicy`
@@ -158,10 +163,14 @@ class HEPNPolicy(GraphPolicy):
         partition: str = "gaussian",
         partition_k: int = 2,
         assignment_temperature: float = 1.0,
+        readout: str = "eq17",
         **kwargs: Any,
     ) -> None:
         _check_positive_ints(n_high_layers=n_high_layers, n_clusters=n_clusters)
         check_partition_arguments(partition, partition_k, assignment_temperature)
+        if readout not in READOUTS:
+            raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
+        self.readout = readout
         self.n_high_layers, self.n_clusters, self.pooling = n_high_layers, n_clusters, pooling
         self.sigma, self.beta, self.coord_hidden_dim = sigma, beta, coord_hidden_dim
         self.partition, self.partition_k = partition, partition_k
@@ -218,6 +227,7 @@ class HEPNPolicy(GraphPolicy):
             partition=self.partition,
             partition_k=self.partition_k,
             assignment_temperature=self.assignment_temperature,
+            readout=self.readout,
         )
 
 

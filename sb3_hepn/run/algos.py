@@ -63,5 +63,11 @@ ALGOS: dict[str, AlgoSpec] = {
         policy_fixed={"partition": "task"},
         description="HEPN with the normalised cut on the task's links (agent-pool, agent-prey) as its partition loss",
     ),
+    "hepn-nbr": AlgoSpec(
+        HEPNPPO,
+        "HEPNPolicy",
+        policy_fixed={"partition": "knn_mincut", "readout": "neighbours"},
+        description="HEPN with the kNN normalised cut and the flat EGN's neighbour readout, the clusters added",
+    ),
     "hepn": AlgoSpec(HEPNPPO, "HEPNPolicy", description="HEPN actor and critic, partition loss"),
 }
