@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from envs import TASKS
+from envs import REGISTRY, TASKS
 from sb3_hepn.run.algos import ALGOS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +79,7 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
         settings = {**defaults, **(entry or {})}
         unknown = sorted(set(settings) - known)
         missing = [key for key in ("steps", "methods", "n_agents", "seeds") if key not in settings]
-        if task not in TASKS or unknown or missing:
+        if task not in REGISTRY or unknown or missing:
             raise ValueError(f"grid spec, task {task!r}: unknown task, unknown keys {unknown} or missing {missing}")
         bad = sorted(set(settings["methods"]) - set(METHODS))
         if bad:
@@ -430,7 +430,7 @@ def report(cells: list[dict[str, Any]], out: Path, settings: str, target: float 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(REGISTRY))
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--steps", type=int, default=50_000, help="budget per run, in agent-steps")

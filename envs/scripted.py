@@ -14,7 +14,9 @@ the one per task that scores 1.0 in ``(R - R_random) / (R_reference - R_random)`
   each agent heading for its own spot near its pool's centre, with repulsion from obstacles and
   other agents; :class:`NearestPool` is the same without the agreement (each agent takes its
   nearest pool), :class:`LocalAssignAndGo` its decentralised variant (the assignment of the agents
-  each one sees), :class:`ReactiveAssignAndGo` a decentralised variant that replans at every step.
+  each one sees), :class:`ReactiveAssignAndGo` a decentralised variant that replans at every step;
+- MPE2 simple_spread, :class:`AssignLandmarks`: agents matched one to one to landmarks, each
+  steering to its own with MPE's force.
 
 A scripted policy is an object with ``reset(env)`` (at the start of every episode) and
 ``act(env) -> (N, 2)`` (:class:`Reference`); :func:`envs.scoring.run_episode` plays one episode
@@ -307,6 +309,30 @@ class UniformRandom:
         return self.rng.uniform(-env.v_max, env.v_max, (len(env.agent_positions), 2))
 
 
+class AssignLandmarks:
+    """MPE2 simple_spread: a one-to-one assignment of agents to landmarks (Hungarian, on the
+    distances at reset), then each agent steers to its landmark with MPE's force: the command
+    ``gain * (target - x) - damping * v``, scaled into the unit disc (MPE's dynamics integrate
+    the force, so the velocity term stops the overshoot).
+
+    :param gain: the pull towards the landmark
+    :param damping: the brake on the agent's own velocity
+    """
+
+    def __init__(self, gain: float = 4.0, damping: float = 1.0) -> None:
+        self.gain, self.damping = gain, damping
+        self.targets: np.ndarray | None = None
+
+    def reset(self, env: Any) -> None:
+        landmarks = env.landmark_positions
+        distances = np.linalg.norm(env.agent_positions[:, None] - landmarks[None], axis=-1)
+        self.targets = landmarks[hungarian(distances)[0]]
+
+    def act(self, env: Any) -> np.ndarray:
+        force = self.gain * (self.targets - env.agent_positions) - self.damping * env.agent_velocities
+        return force / np.maximum(np.linalg.norm(force, axis=-1, keepdims=True), 1.0)
+
+
 class Scripted(NamedTuple):
     """A registered scripted policy: the task it plays, its class and the class's arguments.
     Calling the entry builds the policy."""
@@ -330,12 +356,14 @@ SCRIPTED: dict[str, Scripted] = {
     "reactive_assign_and_go": Scripted("resource_collection", ReactiveAssignAndGo),
     # approaches its place at ``3 * offset`` per second instead of within one step
     "smooth_assign_and_go": Scripted("resource_collection", ReactiveAssignAndGo, {"gain": 3.0}),
+    "assign_landmarks": Scripted("mpe2_simple_spread", AssignLandmarks),
 }
 #: the reference of each task (the normalised score's 1.0)
 REFERENCES: dict[str, Scripted] = {
     "rendezvous": SCRIPTED["centroid"],
     "pursuit": SCRIPTED["chase"],
     "resource_collection": SCRIPTED["assign_and_go"],
+    "mpe2_simple_spread": SCRIPTED["assign_landmarks"],
 }
 #: the decentralised scripted policy of each task, from what each agent sees (``benchmarks.imitation``
 #: imitates it; Pursuit has none: its chase reads the prey's true position)

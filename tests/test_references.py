@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from envs import TASKS, make_parallel_env
+from envs import REGISTRY, TASKS, make_parallel_env
 from envs.assignment import balanced_assignment, hungarian
 from envs.scoring import normalised_score, run_episode, yardstick
 from envs.scripted import (
@@ -315,7 +315,7 @@ def test_every_registered_policy_plays_its_task_and_the_tables_are_registry_entr
         command = policy.act(env)
         assert command.shape == (4, 2) and np.all(np.abs(command) <= env.v_max + 1e-12), name
     registered = list(SCRIPTED.values())
-    assert set(REFERENCES) == set(TASKS) and set(TEACHERS) <= set(TASKS)
+    assert set(REFERENCES) == set(REGISTRY) and set(TEACHERS) <= set(TASKS)
     assert all(
         entry in registered and entry.task == task for table in (REFERENCES, TEACHERS) for task, entry in table.items()
     )

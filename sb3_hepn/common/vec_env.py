@@ -22,8 +22,9 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
-from envs import TASKS, make_parallel_env
-from envs.layout import ObservationLayout
+from envs import REGISTRY, make_parallel_env
+from envs.declared import DeclaredEnv
+from envs.layout import DeclaredLayout, ObservationLayout
 from sb3_hepn.common.wrappers import CentralisedCriticWrapper
 
 
@@ -68,7 +69,7 @@ class SwarmVecEnv(VecEnv):
         super().__init__(self.n_copies * self.n_agents, par_env.observation_space(first), par_env.action_space(first))
         self.render_mode = par_env.unwrapped.render_mode
         self.layout: ObservationLayout = getattr(par_env, "layout", None) or ObservationLayout(
-            actor=par_env.unwrapped.observation_layout
+            actor=par_env.observation_layout, declared=getattr(par_env, "declared", None)
         )
         self._base_seed: int | None = None
         self._actions: np.ndarray | None = None
@@ -175,26 +176,38 @@ def make_vec_env(
     seed: int | None = None,
     centralised_critic: bool = True,
     num_cpus: int = 0,
+    layout: DeclaredLayout | None = None,
+    action: Any = "velocity",
 ) -> SwarmVecEnv:
     """Build the SB3 ``VecEnv`` of ``n_envs`` copies of a swarm task.
 
-    :param task: a task name (one of ``envs.TASKS``) or a function returning a ``ParallelEnv``
+    :param task: a task name (a key of ``envs.REGISTRY``) or a function returning a ``ParallelEnv``:
+        a swarm env, or any ``ParallelEnv`` when ``layout`` declares its observations
     :param n_envs: number of env copies; the VecEnv has ``n_envs * n_agents`` rows
     :param env_kwargs: constructor arguments of the task
     :param seed: if given, copy ``k`` is reset with ``seed + k`` at the first reset
     :param centralised_critic: append the agent-specific global state to each row
         (:class:`sb3_hepn.CentralisedCriticWrapper`)
     :param num_cpus: SuperSuit worker processes (0: in this process)
+    :param layout: the :class:`~envs.layout.DeclaredLayout` of an outside env's observations: the env
+        is wrapped in :class:`~envs.declared.DeclaredEnv` (``None``: the env is a swarm env already)
+    :param action: with ``layout``, the action adapter (``"velocity"``, ``"mpe"`` or an instance)
     """
     env_kwargs = dict(env_kwargs or {})
     if isinstance(task, str):
-        if task not in TASKS:
-            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        if task not in REGISTRY:
+            raise ValueError(f"task must be one of {tuple(REGISTRY)}, got {task!r}")
         par_env = make_parallel_env(task, **env_kwargs)
     elif callable(task):
         par_env = task(**env_kwargs)
     else:
         raise ValueError(f"task must be a task name or a callable, got {task!r}")
+    if not hasattr(par_env.unwrapped, "render_mode"):
+        raise ValueError(
+            f"env: {type(par_env.unwrapped).__name__} has no render_mode (PettingZoo's API): set it, e.g. None"
+        )
+    if layout is not None:
+        par_env = DeclaredEnv(par_env, layout, action)
     if centralised_critic:
         par_env = CentralisedCriticWrapper(par_env)
     venv = SwarmVecEnv(par_env, n_envs, num_cpus=num_cpus)

@@ -19,7 +19,8 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
     row of SB3's shuffled rollout buffer then carries both what the decentralised actor may
     see and what the centralised critic needs. The wrapped env must provide
     ``observation_layout``, ``global_layout``, ``global_observations()`` and
-    ``observation_bounds(global_view)``, as every :class:`envs.engine.SwarmEnv` does. The
+    ``observation_bounds(global_view)`` (itself or through its wrappers), as every
+    :class:`envs.engine.SwarmEnv` and every :class:`envs.declared.DeclaredEnv` does. The
     observation space is the box of the local bounds followed by the global ones. Usable
     without SB3.
 
@@ -28,11 +29,18 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
 
     def __init__(self, env) -> None:
         super().__init__(env)
-        base = env.unwrapped
         for required in ("observation_layout", "global_layout", "global_observations", "observation_bounds"):
-            if not hasattr(base, required):
-                raise ValueError(f"env: {type(base).__name__} has no {required!r}; expected a swarm env")
-        self.layout = ObservationLayout(actor=base.observation_layout, critic=base.global_layout)
+            if not hasattr(env, required):
+                raise ValueError(
+                    f"env: {type(env.unwrapped).__name__} has no {required!r}; expected a swarm env "
+                    "(an outside env needs envs.declared.DeclaredEnv and its declared layout)"
+                )
+        if env.global_layout is None:
+            raise ValueError(
+                "env: its declared layout has no position columns, so there is no global state for a "
+                "centralised critic: declare position, or pass centralised_critic=False"
+            )
+        self.layout = ObservationLayout(env.observation_layout, env.global_layout, getattr(env, "declared", None))
         self.possible_agents = env.possible_agents
         self._local_space: spaces.Space | None = None
         self._space: spaces.Box | None = None
@@ -49,8 +57,7 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
         """The box of ``[local | global]`` rows (the same object for every agent)."""
         local = self.env.observation_space(agent)
         if local is not self._local_space:  # first call, or the base rebuilt its spaces (max_cycles set)
-            base = self.env.unwrapped
-            (low, high), (global_low, global_high) = base.observation_bounds(), base.observation_bounds(True)
+            (low, high), (global_low, global_high) = self.env.observation_bounds(), self.env.observation_bounds(True)
             self._space = spaces.Box(
                 np.concatenate([low, global_low]), np.concatenate([high, global_high]), dtype=np.float32
             )
@@ -65,8 +72,7 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
     def _with_global(self, local: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         if not local:
             return local
-        base = self.env.unwrapped
-        rows = np.concatenate([base.observation_rows, base.global_observations()], axis=1)
+        rows = np.concatenate([self.env.observation_rows, self.env.global_observations()], axis=1)
         return dict(zip(local.keys(), rows))
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):

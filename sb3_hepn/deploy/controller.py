@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from envs import TASKS, make_parallel_env
+from envs import REGISTRY, make_parallel_env
 from envs.validation import MAGNITUDE_LIMIT
 from sb3_hepn.deploy.onnx_export import (
     META_PREFIX,
@@ -321,7 +321,7 @@ class Controller:
         recorded = meta.get("task")
         if task is None:
             if recorded is None:
-                raise ValueError(f"{path}: records no task; pass task= (one of {TASKS})")
+                raise ValueError(f"{path}: records no task; pass task= (one of {tuple(REGISTRY)})")
             task = recorded
         elif recorded is not None and recorded != task:
             raise ValueError(f"{path}: an actor exported for the {recorded} task, not for {task}")
@@ -370,8 +370,8 @@ class Controller:
 
     @staticmethod
     def _make_env(task: str, env_kwargs: dict[str, Any] | None):
-        if task not in TASKS:
-            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        if task not in REGISTRY:
+            raise ValueError(f"task must be one of {tuple(REGISTRY)}, got {task!r}")
         env_kwargs = {k: v for k, v in dict(env_kwargs or {}).items() if k != "render_mode"}
         return make_parallel_env(task, **env_kwargs)
 

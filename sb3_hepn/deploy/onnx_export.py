@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from envs import NODE_TYPES, TASKS, GraphLayout, make_parallel_env
+from envs import NODE_TYPES, REGISTRY, GraphLayout, make_parallel_env
 
 __all__ = [
     "export_actor_onnx",
@@ -305,8 +305,8 @@ def identity_meta(
         if env_kwargs is not None:
             raise ValueError("env_kwargs: recorded only with task=; pass the task too")
     else:
-        if task not in TASKS:
-            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        if task not in REGISTRY:
+            raise ValueError(f"task must be one of {tuple(REGISTRY)}, got {task!r}")
         kwargs = _json_kwargs(env_kwargs or {})
         env = make_parallel_env(task, **kwargs)
         if env.observation_layout != layout:

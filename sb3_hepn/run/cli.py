@@ -8,7 +8,7 @@ import re
 import sys
 from pathlib import Path
 
-from envs import TASKS
+from envs import REGISTRY, TASKS, env_id, task_of
 from sb3_hepn.run.config import MAX_SEED, ConfigError, shorten
 
 
@@ -69,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
         "--env",
         dest="task",
         required=True,
-        help=f"the task: one of {', '.join(TASKS)}, or its env id ({TASKS[0]}_v0, ...)",
+        help=f"the task: one of {', '.join(REGISTRY)}, or its env id ({env_id(TASKS[0])}, ...)",
     )
     train.add_argument("--algo", default="hepn", help=f"the method: one of {', '.join(ALGOS)} (default: hepn)")
     train.add_argument("--config", help="RL-Zoo-style yaml (default: the shipped zoo_configs/<task>.yml)")
@@ -149,7 +149,7 @@ def cmd_train(args) -> None:
     from sb3_hepn.run.config import default_config, load_config, parse_overrides
     from sb3_hepn.run.training import train
 
-    task = args.task[:-3] if args.task.endswith("_v0") else args.task
+    task = task_of(args.task) or args.task  # an unknown name: load_config's error names it
     _check_count(args.seed, "--seed", MAX_SEED, low=0)
     _check_count(args.checkpoint_every, "--checkpoint-every", 10**12)
     _check_output_dir(args.runs, "--log-folder")

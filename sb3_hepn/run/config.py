@@ -45,7 +45,8 @@ from yaml.reader import Reader
 from yaml.resolver import Resolver
 from yaml.scanner import Scanner
 
-from envs import TASKS, make_parallel_env
+import envs
+from envs import REGISTRY, make_parallel_env, task_of
 from envs.scripted import EXPERTS
 from sb3_hepn.run.schema import (
     ALGO_FIELDS,
@@ -182,7 +183,7 @@ class RunConfig:
 
 def env_id(task: str) -> str:
     """The env id of a task, the key of its section in a config file (``rendezvous_v0``)."""
-    return f"{task}_v0"
+    return envs.env_id(task)
 
 
 def default_config(task: str) -> Path:
@@ -432,14 +433,14 @@ def load_config(
     from sb3_hepn.run.algos import ALGOS
 
     path = Path(path)
-    if task not in TASKS:
-        raise ConfigError(f"{path}: unknown task {short_repr(task)} (expected one of {', '.join(TASKS)})")
+    if task not in REGISTRY:
+        raise ConfigError(f"{path}: unknown task {short_repr(task)} (expected one of {', '.join(REGISTRY)})")
     if algo not in ALGOS:
         raise ConfigError(f"{path}: unknown algo {short_repr(algo)} (expected one of {', '.join(ALGOS)})")
     data = read_yaml(path)
-    unknown_ids = sorted(set(data) - {env_id(t) for t in TASKS} - {"default"}, key=str)  # keys of any type
+    unknown_ids = sorted(set(data) - {env_id(t) for t in REGISTRY} - {"default"}, key=str)  # keys of any type
     if unknown_ids:
-        expected = [env_id(t) for t in TASKS]
+        expected = [env_id(t) for t in REGISTRY]
         raise ConfigError(f"{path}: unknown env id {short_repr(unknown_ids[0])} (expected one of {expected})")
     entry = data.get(env_id(task), data.get("default"))
     if not isinstance(entry, dict):
@@ -647,20 +648,20 @@ def read_run_config(run_dir: str | Path) -> dict[str, Any]:
     (``{<task>_v0: {<algo>: section}}``) is read as well.
 
     :param run_dir: the run directory
-    :return: the mapping, with ``task`` one of ``envs.TASKS``, ``env_kwargs`` a dict, and
+    :return: the mapping, with ``task`` a key of ``envs.REGISTRY``, ``env_kwargs`` a dict, and
         ``seed`` (where given) an integer in ``[0, MAX_SEED]``
     :raises ConfigError: a missing or malformed file (the message names it)
     """
     path = Path(run_dir) / "config.yml"
     data = read_yaml(path)
     if "task" not in data:  # the RL-Zoo schema alone: exactly one env id with one method section
-        ids = [key for key in data if isinstance(key, str) and key.endswith("_v0") and key[:-3] in TASKS]
+        ids = [key for key in data if isinstance(key, str) and key in {env_id(t) for t in REGISTRY}]
         sections = data[ids[0]] if len(ids) == 1 else None
         if isinstance(sections, dict) and len(sections) == 1 and isinstance(next(iter(sections.values())), dict):
             algo, section = next(iter(sections.items()))
-            data = {"task": ids[0][:-3], "algo": algo, "env_kwargs": section.get("env_kwargs"), "config": data}
-    if data.get("task") not in TASKS:
-        raise ConfigError(f"{path}: task: expected one of {', '.join(TASKS)}, got {short_repr(data.get('task'))}")
+            data = {"task": task_of(ids[0]), "algo": algo, "env_kwargs": section.get("env_kwargs"), "config": data}
+    if data.get("task") not in REGISTRY:
+        raise ConfigError(f"{path}: task: expected one of {', '.join(REGISTRY)}, got {short_repr(data.get('task'))}")
     seed = data.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
         raise ConfigError(f"{path}: seed: expected an integer in [0, {MAX_SEED}], got {short_repr(seed)}")

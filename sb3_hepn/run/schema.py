@@ -26,6 +26,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 from envs.scripted import EXPERTS
+from sb3_hepn.nn.hepn import READOUTS
 from sb3_hepn.nn.hierarchy import PARTITIONS
 from sb3_hepn.policies.base import ACTION_SQUASHES
 
@@ -208,6 +209,7 @@ POLICY_FIELDS: dict[str, Field] = {
     "partition": Field("choice", choices=PARTITIONS),
     "partition_k": Field("int", 1, 64),
     "assignment_temperature": _positive(1e6),
+    "readout": Field("choice", choices=READOUTS),
     "pooling": Field("choice", choices=("mean", "sum")),
     "sigma": _positive(1e6),
     "beta": _nonnegative(1e6),
