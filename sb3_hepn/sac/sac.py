@@ -213,6 +213,15 @@ class HEPNSAC(SAC):
             scaled_action = np.clip(scaled_action + action_noise(), -1, 1)
         return self.policy.unscale_action(scaled_action), scaled_action
 
+    def dump_logs(self) -> None:
+        # Deviation from OffPolicyAlgorithm.dump_logs: at most once per env step. SB3 counts an
+        # episode per finished row (``time/episodes``, ``log_interval``), and all N rows of a team
+        # finish together, so it would dump the same step several times
+        if getattr(self, "_dumped_at", None) == self.num_timesteps:
+            return
+        self._dumped_at = self.num_timesteps
+        super().dump_logs()
+
     # ------------------------------------------------------------------ training
     def _auxiliary_loss(self, losses: AuxiliaryLosses, prefix: str, logs: dict[str, list[float]]) -> th.Tensor | float:
         """``sum_k weight_k * loss_k`` of a network's auxiliary losses (each logged as ``prefix + name``)."""
