@@ -13,8 +13,10 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_hepn import make_vec_env
+from envs import make_parallel_env
+from sb3_hepn import CentralisedCriticWrapper, make_vec_env
 from sb3_hepn.common.symmetry import transform_observation
 from sb3_hepn.sac import HEPNSAC, HEPNSACPolicy, TeamReplayBuffer
 from sb3_hepn.sac.critics import ActionGraphQ, NormQ
@@ -377,6 +379,22 @@ def test_trained_policy_symmetry_on_real_rows():
             torch.testing.assert_close(v2, v, rtol=1e-4, atol=1e-4)
         log_prob, log_prob2 = policy.actor.log_prob(obs, actions), policy.actor.log_prob(obs2, _act(q, actions))
         torch.testing.assert_close(log_prob2, log_prob, rtol=1e-4, atol=1e-4)
+
+
+def test_predict_local_and_vec_normalize():
+    """Local rows alone give the same commands as the full rows; VecNormalize's observation
+    scaling is refused for the graph policies (it breaks their symmetry), its reward scaling is not."""
+    venv = make_vec_env("rendezvous", 1, dict(n_agents=N_AGENTS))
+    model = _model(venv)
+    env = CentralisedCriticWrapper(make_parallel_env("rendezvous", n_agents=N_AGENTS))
+    obs, _ = env.reset(seed=3)
+    rows = np.stack(list(obs.values()))
+    local = model.policy.predict_local({agent: row[venv.layout.actor_slice] for agent, row in obs.items()})
+    assert list(local) == list(obs)
+    np.testing.assert_allclose(np.stack(list(local.values())), model.predict(rows, deterministic=True)[0], atol=1e-6)
+    with pytest.raises(ValueError, match="VecNormalize"):
+        _model(VecNormalize(make_vec_env("rendezvous", 1, dict(n_agents=N_AGENTS))))
+    _model(VecNormalize(make_vec_env("rendezvous", 1, dict(n_agents=N_AGENTS)), norm_obs=False))
 
 
 def test_constructor_checks():

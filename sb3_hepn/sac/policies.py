@@ -296,6 +296,34 @@ class TeamSACPolicy(BasePolicy):
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> Tensor:
         return self.actor(observation, deterministic)
 
+    def predict_local(
+        self, observation: np.ndarray | dict[str, np.ndarray], deterministic: bool = True
+    ) -> np.ndarray | dict[str, np.ndarray]:
+        """Actions from local observations alone: decentralised execution, without the critic's part
+        (as :meth:`MAPPOPolicy.predict_local <sb3_hepn.policies.base.MAPPOPolicy.predict_local>`).
+
+        :param observation: ``(N, layout.actor.size)`` local rows, one ``(layout.actor.size,)`` row,
+            or a PettingZoo dict ``{agent: row}`` (what a plain env's ``reset`` and ``step`` return)
+        :param deterministic: the deterministic action ``v f(mean)`` (default) or a sample
+        :return: the commands in the env's units (the disc of radius ``v``), in the same structure
+        """
+        if isinstance(observation, dict):
+            agents = list(observation)
+            actions = self.predict_local(np.stack([observation[a] for a in agents]), deterministic)
+            return dict(zip(agents, actions))
+        rows = np.asarray(observation, dtype=np.float32)
+        size = self.layout.actor.size
+        if rows.shape[-1:] != (size,) or rows.ndim not in (1, 2):
+            raise ValueError(f"observation: expected local rows of shape (N, {size}) or ({size},), got {rows.shape}")
+        self.set_training_mode(False)
+        with th.no_grad():
+            local = th.as_tensor(rows.reshape(-1, size), device=self.device)
+            # the actor's slice is the start of a row: local rows are read whole
+            mean = outputs_and_losses(self.actor.mean_net, local)[0]
+            actions = self.actor.distribution(mean).get_actions(deterministic=deterministic).cpu().numpy()
+        actions = np.clip(self.unscale_action(actions), self.action_space.low, self.action_space.high)
+        return actions.reshape(*rows.shape[:-1], self.action_dim)
+
     def set_training_mode(self, mode: bool) -> None:
         """Train or eval mode of the actor and the critic (the target stays in eval mode)."""
         self.actor.set_training_mode(mode)
