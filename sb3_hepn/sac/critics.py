@@ -128,8 +128,9 @@ class ActionGraphQ(nn.Module):
 
 
 class NormQ(nn.Module):
-    """``q_form="norm"``: ``Q_i = phi_Q(H_out_i, ||a_i||_2)`` of HEPN (``out="q"``) on the team
-    graph of row ``i`` (node 0: row ``i``'s agent). Rows need not come in teams.
+    """``q_form="norm"``: ``Q_i = phi_Q(H_out_i, ||a_i||_2)`` of HEPN (``out="q"``; supplement Eq. 2,
+    docs/method.md, "Action module") on the team graph of row ``i`` (node 0: row ``i``'s agent).
+    Rows need not come in teams.
 
     :param layout: the global layout the critic reads
     :param hepn_kwargs: the arguments of :class:`~sb3_hepn.nn.hepn.HEPN` after ``node_in_dim``
