@@ -184,7 +184,8 @@ class DeclaredLayout:
     each row into the row format of :class:`GraphLayout`, which every policy reads.
 
     :param obs_dim: the length of a row (every agent's observation has this one shape)
-    :param slots: the other bodies a row describes (:class:`Slot`), in the row's order
+    :param slots: the other bodies a row describes (:class:`Slot`), the other agents first (as in this
+        project's tasks; GCS's policy needs it), then the rest
     :param position: the two columns of the observer's absolute position, or ``None``. Graph
         policies never read it (their graphs are relative to the observer, so translation-invariant);
         the centralised critic needs it to place the other agents

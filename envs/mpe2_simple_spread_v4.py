@@ -42,7 +42,7 @@ def simple_spread_layout(n_agents: int, partial: bool = False) -> DeclaredLayout
     agents = tuple(Slot("agent", (first_agent + 2 * k, first_agent + 2 * k + 1)) for k in range(n_agents - 1))
     return DeclaredLayout(
         obs_dim=4 + 2 * n_agents + 4 * (n_agents - 1),
-        slots=landmarks + agents,
+        slots=agents + landmarks,  # the other agents first, as in this project's tasks
         position=(2, 3),
         velocity=(0, 1),
         absent_when="zero" if partial else "never",
@@ -56,10 +56,13 @@ class SimpleSpread(DeclaredEnv):
     entity_types: tuple[str, ...]
     #: the policy's command box (MPE's net force per axis, before its sensitivity)
     v_max = np.ones(2)
+    #: episode metric -> the name of its mean in an evaluation summary (default ``<metric>_mean``)
+    metric_summaries: dict[str, str] = {}
 
-    def __init__(self, env, n_agents: int, partial: bool) -> None:
+    def __init__(self, env, n_agents: int, partial: bool, max_cycles: int) -> None:
         super().__init__(env, simple_spread_layout(n_agents, partial), MPEAction())
         self.entity_types = ("pool",) * n_agents
+        self.max_cycles = max_cycles
 
     @property
     def world(self) -> Any:
@@ -139,4 +142,4 @@ def parallel_env(
         render_mode=render_mode,
         **extra,
     )
-    return SimpleSpread(env, n_agents, partial)
+    return SimpleSpread(env, n_agents, partial, max_cycles)

@@ -104,7 +104,7 @@ def beacons_layout(n_agents: int) -> DeclaredLayout:
         Slot("agent", (first + 2 * k, first + 2 * k + 1), rel_vel=(vel + 2 * k, vel + 2 * k + 1))
         for k in range(n_agents - 1)
     )
-    return DeclaredLayout(obs_dim=4 + 2 * n_agents + 4 * (n_agents - 1), slots=beacons + robots,
+    return DeclaredLayout(obs_dim=4 + 2 * n_agents + 4 * (n_agents - 1), slots=robots + beacons,
                           position=(0, 1), velocity=(2, 3))  # fmt: skip
 
 

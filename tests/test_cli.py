@@ -356,17 +356,22 @@ def test_cli_subprocess_has_no_traceback(tmp_path):
 
 
 def test_shipped_configs_are_valid():
-    from envs import TASKS
+    from envs import REGISTRY
     from sb3_hepn.run.algos import ALGOS
     from sb3_hepn.run.config import default_config, load_config
     from sb3_hepn.run.models import build_model
 
     guided = []
-    for task in TASKS:
+    for task in REGISTRY:
         for algo in ALGOS:
             config = load_config(default_config(task), task, algo)
             model = build_model(config, seed=0)
             assert config.n_timesteps >= 1e5 and type(model.policy) is ALGOS[algo].policy_class
+            if algo == "sb3-ppo":  # SB3's own PPO on local rows: its defaults but the rollout
+                layout = model.env.layout
+                assert layout.critic is None and model.observation_space.shape == (layout.actor.size,)
+                assert (model.n_steps, model.batch_size, model.n_epochs, model.learning_rate) == (200, 400, 10, 3e-4)
+                continue
             if model.expert is not None:  # an expert-guided section: its own recipe; reward_only undoes it
                 assert model.imitation_coef(1.0) > 0 and model.expert.n_agents == config.env_kwargs["n_agents"]
                 guided.append((task, algo))

@@ -235,10 +235,10 @@ def test_graph_policies_are_equivariant_on_simple_spread(policy: str, reflect: b
         moved = transform_observation(obs, layout, q, t)
         torch.testing.assert_close(p.actor(moved[:, layout.actor_slice]), mean @ q.T, rtol=1e-9, atol=1e-9)
         torch.testing.assert_close(p.critic(moved[:, layout.critic_slice]), value, rtol=1e-9, atol=1e-9)
-        # permuting the landmark slots (and, separately, the other agents' slots) of the actor part
+        # permuting the other agents' slots (and, separately, the landmark slots) of the actor part
         f, actor = layout.actor.slot_dim, layout.actor
         slots = obs[:, 4 : actor.size].reshape(len(obs), actor.n_slots, f)
-        perm = torch.cat([torch.randperm(4), 4 + torch.randperm(3)])
+        perm = torch.cat([torch.randperm(3), 3 + torch.randperm(4)])
         permuted = torch.cat([obs[:, :4], slots[:, perm].reshape(len(obs), -1), obs[:, actor.size :]], 1)
         torch.testing.assert_close(p.actor(permuted[:, layout.actor_slice]), mean, rtol=1e-9, atol=1e-9)
     assert mean.abs().max() > 1e-3

@@ -22,5 +22,6 @@ pursuit_v0:
   egnn: {}                        # one EGN layer, HEPN's low level without the hierarchy
   gnn: {}                         # two message-passing layers on raw coordinates
   mlp: {}                         # net_arch [128, 128] with LayerNorm (Table 1's hidden size 128)
+  sb3-ppo: {n_steps: 200, batch_size: 400}  # SB3's own PPO("MlpPolicy") on local observations, else its defaults
   esp: {}                         # the MLP with O(2) augmentation and a consistency loss
   gcs: {}                         # GCS: DAG generator, depth <= 3, the MLP actor after its parents

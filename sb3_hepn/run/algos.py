@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from stable_baselines3 import PPO
+
+from sb3_hepn.policies.base import MAPPOPolicy
 from sb3_hepn.policies.graph import GraphPolicy
 from sb3_hepn.ppo import HEPNPPO
 
@@ -18,6 +21,8 @@ class AlgoSpec:
     :param fixed: constructor arguments that define the method (not overridable by a config)
     :param description: one line for ``--help`` and the benchmark reports
     :param policy_fixed: policy arguments that define the method (not overridable by a config)
+    :param centralised_critic: the rows carry the global state for the critic; False: each row is
+        the agent's local observation alone (SB3's own policies read the whole row)
     """
 
     algorithm: type
@@ -25,11 +30,17 @@ class AlgoSpec:
     fixed: dict[str, Any] = field(default_factory=dict)
     description: str = ""
     policy_fixed: dict[str, Any] = field(default_factory=dict)
+    centralised_critic: bool = True
 
     @property
     def policy_class(self) -> type:
         """The policy class of :attr:`policy`."""
         return self.algorithm.policy_aliases[self.policy]
+
+    @property
+    def takes_layout(self) -> bool:
+        """The policy reads the observation layout (this project's policies; not SB3's own)."""
+        return issubclass(self.policy_class, MAPPOPolicy)
 
     @property
     def is_graph(self) -> bool:
@@ -40,6 +51,14 @@ class AlgoSpec:
 #: method name -> spec, baselines first
 ALGOS: dict[str, AlgoSpec] = {
     "mlp": AlgoSpec(HEPNPPO, "MlpPolicy", description="MAPPO's MLP actor and critic (not equivariant)"),
+    # the outside anchor: SB3's PPO("MlpPolicy") on each agent's own observation, parameter-shared
+    # through SuperSuit, as PettingZoo's SB3 tutorial trains it (no centralised critic, SB3's defaults)
+    "sb3-ppo": AlgoSpec(
+        PPO,
+        "MlpPolicy",
+        description="SB3's own PPO('MlpPolicy') on each agent's local observation (PettingZoo's tutorial)",
+        centralised_critic=False,
+    ),
     "esp": AlgoSpec(HEPNPPO, "ESPPolicy", description="MLP with O(2) augmentation and a consistency loss (ESP)"),
     "gnn": AlgoSpec(HEPNPPO, "GNNPolicy", description="message-passing GNN on raw coordinates (not equivariant)"),
     "egnn": AlgoSpec(HEPNPPO, "EGNNPolicy", description="flat EGN actor and critic: HEPN without the hierarchy"),

@@ -453,8 +453,12 @@ def load_config(
         raise ConfigError(f"{path}: {env_id(task)}.{DEFAULTS_KEY}: expected a mapping")
     if not isinstance(section, dict):
         raise ConfigError(f"{path}: {env_id(task)}: no mapping for algo {short_repr(algo)}")
-    # a preset's keys that the method fixes (hepn-nopart's partition_coef) are left to the method
-    settings = {k: v for k, v in PRESETS.get(preset or "", {}).items() if k not in ALGOS[algo].fixed}
+    # a key of `defaults` or of a preset that the method's algorithm does not take (SB3's plain PPO
+    # has no gradient_chunk_size) is not for it; one the method fixes (hepn-nopart's partition_coef)
+    # is left to the method. A section's own keys are all checked.
+    takes = set(_parameters(ALGOS[algo].algorithm.__init__)) | set(ZOO_KEYS)
+    shared = {k: v for k, v in shared.items() if k in takes or k not in ALGO_FIELDS}
+    settings = {k: v for k, v in PRESETS.get(preset or "", {}).items() if k not in ALGOS[algo].fixed and k in takes}
     merged = merge_section(merge_section(shared, section), settings)
     merged = merge_section(merged, overrides or {})
     return validate_section(merged, task, algo, f"{path}: {env_id(task)}.{algo}", _origins(overrides or {}))

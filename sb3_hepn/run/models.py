@@ -45,8 +45,12 @@ MAX_EXPANSION = 20
 def build_model(config: RunConfig, seed: int, tensorboard_log: str | None = None, verbose: int = 0):
     """The model a config describes, on a fresh VecEnv (trusted code: nothing unpickled)."""
     spec = ALGOS[config.algo]
-    venv = make_vec_env(config.task, config.n_envs, config.env_kwargs, seed=seed)
-    policy_kwargs = dict(config.policy_kwargs, **spec.policy_fixed, layout=venv.layout)
+    venv = make_vec_env(
+        config.task, config.n_envs, config.env_kwargs, seed=seed, centralised_critic=spec.centralised_critic
+    )
+    policy_kwargs = dict(config.policy_kwargs, **spec.policy_fixed)
+    if spec.takes_layout:
+        policy_kwargs["layout"] = venv.layout
     kwargs = {**config.algo_kwargs, **spec.fixed}
     if kwargs.get("expert") is not None:  # the config names the expert; the trainer takes the labeller
         kwargs["expert"] = make_expert(kwargs["expert"], config.task, config.env_kwargs, venv.layout)

@@ -1,0 +1,24 @@
+# RL-Zoo-style config for MPE2's simple_spread_v4 (`pip install '.[mpe]'`), read with yaml.safe_load.
+# The env comes from outside this project and is read through its declared layout
+# (envs/mpe2_simple_spread_v4.py): landmarks are pool nodes, the other agents agent nodes. Every
+# method trains with HEPNPPO's defaults (the supplement's Table 1), except the rollout of 50 steps
+# (two episodes of MPE's 25), as in this project's own tasks. n_timesteps counts agent-steps.
+mpe2_simple_spread_v4:
+  defaults:
+    n_timesteps: !!float 3e5
+    n_envs: 4                     # env copies; SB3 sees n_envs * n_agents rows
+    env_kwargs:
+      n_agents: 3
+    n_steps: 50                   # steps per rollout and update (Table 1: 200)
+    gradient_chunk_size: 4096
+  hepn: {}                        # HEPNPolicy: hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters
+  hepn-nopart: {}                 # the same without the partition loss (the ablation)
+  hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
+  hepn-nbr: {}                    # HEPN with the kNN cut and the flat EGN's neighbour readout (clusters added)
+  hepn-task: {}                   # HEPN with the normalised cut on the task's links (agent-landmark)
+  egnn: {}                        # one EGN layer, HEPN's low level without the hierarchy
+  gnn: {}                         # two message-passing layers on raw coordinates
+  mlp: {}                         # net_arch [128, 128] with LayerNorm (Table 1's hidden size 128)
+  sb3-ppo: {n_steps: 200, batch_size: 400}  # SB3's own PPO("MlpPolicy") on local observations, else its defaults
+  esp: {}                         # the MLP with O(2) augmentation and a consistency loss
+  gcs: {}                         # GCS: DAG generator, depth <= 3, the MLP actor after its parents
