@@ -21,6 +21,7 @@ _EXPORTS = {
     "SwarmVecEnv": "sb3_hepn.common.vec_env",
     "ValueNorm": "sb3_hepn.policies.value_norm",
     "HEPNPPO": "sb3_hepn.ppo",
+    "HEPNSAC": "sb3_hepn.sac",
     "HEPNPolicy": "sb3_hepn.policies",
     "EGNNPolicy": "sb3_hepn.policies",
     "GNNPolicy": "sb3_hepn.policies",

@@ -1,6 +1,6 @@
 """The package's layers: imports point downward only, and the env and deployment side import no torch.
 
-run/, deploy/ -> ppo/ -> policies/ -> nn/, common/ -> envs/ (CONTRIBUTING.md, "Layout").
+run/, deploy/ -> ppo/, sac/ -> policies/ -> nn/, common/ -> envs/ (CONTRIBUTING.md, "Layout").
 Every import counts, a function's lazy one as much as a module's own.
 """
 
@@ -23,6 +23,7 @@ RANKS = {
     "sb3_hepn.common": 1,
     "sb3_hepn.policies": 2,
     "sb3_hepn.ppo": 3,
+    "sb3_hepn.sac": 3,
     "sb3_hepn.run": 4,
     "sb3_hepn.deploy": 4,
 }
@@ -132,3 +133,8 @@ def test_the_rule_catches_upward_and_sideways_imports(tmp_path: Path) -> None:
     assert violations("envs.engine", {"sb3_hepn.nn.graph"}) == ["sb3_hepn.nn.graph"]
     assert violations("sb3_hepn.common.vec_env", {"sb3_hepn", "envs.layout", "numpy"}) == ["sb3_hepn"]
     assert violations("sb3_hepn.deploy.controller", {"sb3_hepn.run.models", "sb3_hepn.ppo", "envs"}) == []
+    # the two trainers sit side by side: neither imports the other
+    assert violations("sb3_hepn.sac.sac", {"sb3_hepn.ppo.buffers", "sb3_hepn.policies.base"}) == [
+        "sb3_hepn.ppo.buffers"
+    ]
+    assert violations("sb3_hepn.ppo.ppo", {"sb3_hepn.sac"}) == ["sb3_hepn.sac"]
