@@ -219,10 +219,13 @@ def test_squashed_policies_train_and_round_trip(build, tmp_path):
     buffer = model.rollout_buffer
     actions = buffer.actions.reshape(-1, 2)
     np.testing.assert_array_equal(np.clip(actions, model.action_space.low, model.action_space.high), actions)
-    # the stored actions get the log-probabilities of the rollout (PPO's ratio starts at 1)
+    # the stored actions, at their stored Gaussian samples, get the log-probabilities of the rollout
+    # (PPO's ratio starts at 1)
     obs = th.as_tensor(buffer.observations.reshape(len(actions), -1))
+    u = th.as_tensor(buffer.gaussian_actions.reshape(-1, 2))
+    th.testing.assert_close(th.as_tensor(actions), radial_tanh(u, 1.0), atol=1e-6, rtol=0)
     with th.no_grad():
-        evaluation = policy.evaluate_actions_normalized(obs, th.as_tensor(actions))
+        evaluation = policy.evaluate_actions_normalized(obs, th.as_tensor(actions), gaussian_actions=u)
     assert evaluation.entropy is None
     th.testing.assert_close(evaluation.log_prob, th.as_tensor(buffer.log_probs.reshape(-1)), atol=1e-4, rtol=1e-5)
     th.testing.assert_close(evaluation.mean_actions, policy.get_distribution(obs).mode(), atol=1e-6, rtol=0)
@@ -243,6 +246,33 @@ def test_squashed_policies_train_and_round_trip(build, tmp_path):
     np.testing.assert_allclose(want, squashed, atol=1e-6)  # predict's clipping changes nothing
     local = loaded.policy.predict_local(rows[:, policy.layout.actor_slice])
     np.testing.assert_allclose(local, want, atol=1e-6)
+
+
+@pytest.mark.parametrize("build, scale", [(_mlp_model, 30.0), (_hepn_model, 0.6)], ids=["mlp", "hepn"])
+def test_a_saturated_mean_is_evaluated_at_the_sample_the_rollout_drew(build, scale):
+    """Means far beyond the bound (about 70 v_max): ``tanh`` saturates in float32, so ``f^{-1}(a)``
+    cannot recover ``u``. The buffer keeps the drawn ``u``, training evaluates it exactly (PPO's
+    ratio starts at 1, every log-probability and gradient finite), and the inverse alone would not."""
+    model = build(**SQUASH)
+    policy = model.policy
+    _perturb(policy.actor, scale, seed=2)  # means of tens to hundreds of v_max
+    collect(model)
+    buffer = model.rollout_buffer
+    actions, u = buffer.actions.reshape(-1, 2), buffer.gaussian_actions.reshape(-1, 2)
+    saturated = np.linalg.norm(u, axis=1) > 10.0  # far past the bound of 1
+    assert saturated.sum() >= 10
+    np.testing.assert_allclose(np.linalg.norm(actions[saturated], axis=1), 1.0, atol=1e-6)
+    obs = th.as_tensor(buffer.observations.reshape(len(actions), -1))
+    exact = policy.evaluate_actions_normalized(obs, th.as_tensor(actions), gaussian_actions=th.as_tensor(u))
+    th.testing.assert_close(exact.log_prob.detach(), th.as_tensor(buffer.log_probs.reshape(-1)), atol=1e-3, rtol=1e-5)
+    exact.log_prob.sum().backward()
+    grads = [p.grad for p in policy.actor.parameters() if p.grad is not None]
+    assert grads and all(th.isfinite(g).all() for g in grads)
+    with th.no_grad():  # from the actions alone: a different (clamped) u, and log-probabilities far off
+        inverted = policy.evaluate_actions_normalized(obs, th.as_tensor(actions)).log_prob
+    assert (inverted - exact.log_prob.detach()).abs().max() > 1.0
+    model.learn(2 * model.n_steps * model.n_envs)
+    assert all(th.isfinite(v).all() for v in policy.state_dict().values())
 
 
 def test_default_is_the_plain_gaussian():

@@ -227,6 +227,7 @@ class MAPPOPolicy(ActorCriticPolicy):
     #: one of them samples its own actions, and ``action_squash`` is refused for it
     _ACTION_PATHS: ClassVar[tuple[str, ...]] = (
         "actions_and_log_prob",
+        "sample_actions",
         "evaluate_actions_normalized",
         "predict_local",
         "_predict",
@@ -437,13 +438,36 @@ class MAPPOPolicy(ActorCriticPolicy):
     def actions_and_log_prob(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
         """Actions (the deterministic one if ``deterministic``) and their log-probabilities, from the actor
         alone (rollouts defer the critic)."""
+        if self.action_squash is not None:
+            actions, log_prob, _ = self.sample_actions(obs, deterministic)
+            return actions, log_prob
         distribution = self.get_distribution(obs)
         actions = distribution.get_actions(deterministic=deterministic)
         log_prob = distribution.log_prob(actions)
         return actions.reshape((-1, *self.action_space.shape)), log_prob  # type: ignore[misc]
 
+    def sample_actions(
+        self, obs: th.Tensor, deterministic: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """:meth:`actions_and_log_prob`, and with ``action_squash`` the pre-squash Gaussian sample ``u``
+        of each action, at which its log-probability is exact (``None`` without a squash). The rollout
+        buffer keeps ``u``, so that training evaluates the same ``u`` instead of ``f^{-1}(a)``, which
+        float rounding cannot recover once ``tanh`` saturates."""
+        if self.action_squash is None:
+            return (*self.actions_and_log_prob(obs, deterministic), None)
+        distribution = self.get_distribution(obs)
+        actions = distribution.get_actions(deterministic=deterministic)
+        gaussian_actions = distribution.gaussian_actions  # the draw just above
+        log_prob = distribution.log_prob(actions, gaussian_actions)
+        shape = (-1, *self.action_space.shape)
+        return actions.reshape(shape), log_prob, gaussian_actions.reshape(shape)  # type: ignore[misc]
+
     def evaluate_actions_normalized(
-        self, obs: PyTorchObs, actions: th.Tensor, team_size: int | None = None
+        self,
+        obs: PyTorchObs,
+        actions: th.Tensor,
+        team_size: int | None = None,
+        gaussian_actions: th.Tensor | None = None,
     ) -> PolicyEvaluation:
         """Like :meth:`evaluate_actions`, with the critic's *normalised* values, the action means
         and the auxiliary losses of this forward pass: everything the trainer's loss reads.
@@ -453,6 +477,9 @@ class MAPPOPolicy(ActorCriticPolicy):
         :param team_size: the rows come in whole teams of this many agents (row ``k * N + a``
             is agent ``a`` of team state ``k``), so a team critic evaluates one graph per team
             (see :attr:`critic_team_size`); ``None``: row by row
+        :param gaussian_actions: with ``action_squash``, the pre-squash ``u`` of each action
+            (:meth:`sample_actions`): the log-probability is evaluated there exactly; ``None``:
+            at ``u = f^{-1}(a)``
         """
         features = self._features(obs)
         mean_actions, actor_losses = outputs_and_losses(self.actor, features[:, self._actor_slice])
@@ -460,9 +487,13 @@ class MAPPOPolicy(ActorCriticPolicy):
             raise ValueError(f"the actor must return (B, {self.action_dim}) means, got {tuple(mean_actions.shape)}")
         values, critic_losses = self._normalized_values_and_losses(features, team_size)
         distribution = self._distribution(mean_actions)
+        if gaussian_actions is not None and self.action_squash is not None:
+            log_prob = distribution.log_prob(actions, gaussian_actions)
+        else:
+            log_prob = distribution.log_prob(actions)
         return PolicyEvaluation(
             values,
-            distribution.log_prob(actions),
+            log_prob,
             distribution.entropy(),
             self.squash_actions(mean_actions),
             merge_losses(actor_losses, critic_losses),

@@ -14,7 +14,8 @@ ValueFunction = Callable[[np.ndarray, "int | None"], np.ndarray]
 
 
 class TeamRolloutSamples(NamedTuple):
-    """SB3's ``RolloutBufferSamples`` plus the expert's command of each row (zeros without an expert)."""
+    """SB3's ``RolloutBufferSamples`` plus the expert's command of each row (zeros without an expert)
+    and the pre-squash Gaussian sample of each action."""
 
     observations: th.Tensor
     actions: th.Tensor
@@ -23,6 +24,7 @@ class TeamRolloutSamples(NamedTuple):
     advantages: th.Tensor
     returns: th.Tensor
     expert_actions: th.Tensor
+    gaussian_actions: th.Tensor  # the pre-squash sample of each action (the action itself without a squash)
 
     def chunk(self, rows: slice) -> TeamRolloutSamples:
         """The same samples at rows ``rows`` only."""
@@ -44,6 +46,9 @@ class TeamRolloutBuffer(RolloutBuffer):
       SB3 computes step by step, bootstrap at time limits included.
     - **Expert labels.** :meth:`add` takes a scripted expert's commands for the rows it adds
       (``expert_actions=``, as sb3-contrib's masks), the targets of HEPNPPO's imitation term.
+    - **Pre-squash samples.** With a squashed action distribution, :meth:`add` also takes the
+      Gaussian sample ``u`` behind each action (``gaussian_actions=``), so the training
+      log-probability is evaluated at the ``u`` that was drawn.
     - **Whole-team minibatches.** With ``team_size``, :meth:`get` shuffles whole team states:
       each minibatch holds teams with their rows in agent order (row ``k * N + a`` is agent
       ``a`` of team ``k``), so a team critic evaluates one graph per team. Without it, the
@@ -56,15 +61,26 @@ class TeamRolloutBuffer(RolloutBuffer):
         super().reset()
         self.truncations: list[tuple[int, int, np.ndarray]] = []  # (step, row, final observation)
         self.expert_actions = np.zeros_like(self.actions, dtype=np.float32)
+        self.gaussian_actions = np.zeros_like(self.actions, dtype=np.float32)
 
-    def add(self, *args: Any, expert_actions: np.ndarray | None = None, **kwargs: Any) -> None:
+    def add(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        *args: Any,
+        expert_actions: np.ndarray | None = None,
+        gaussian_actions: np.ndarray | None = None,
+        **kwargs: Any,
+    ) -> None:
         """SB3's ``RolloutBuffer.add``, plus the expert's ``(n_envs, action_dim)`` commands at these
-        rows (``None``: no expert, zeros)."""
+        rows (``None``: no expert, zeros) and the pre-squash samples of the actions (``None``: the
+        actions themselves, as for an unsquashed Gaussian)."""
+        shape = self.expert_actions.shape[1:]
         if expert_actions is not None:
-            self.expert_actions[self.pos] = np.asarray(expert_actions, dtype=np.float32).reshape(
-                self.expert_actions.shape[1:]
-            )
-        super().add(*args, **kwargs)
+            self.expert_actions[self.pos] = np.asarray(expert_actions, dtype=np.float32).reshape(shape)
+        u = action if gaussian_actions is None else gaussian_actions
+        self.gaussian_actions[self.pos] = np.asarray(u, dtype=np.float32).reshape(shape)
+        super().add(obs, action, *args, **kwargs)
 
     def add_truncation(self, row: int, final_observation: np.ndarray) -> None:
         """Record that row ``row``'s episode was truncated at the step about to be added.
@@ -125,4 +141,5 @@ class TeamRolloutBuffer(RolloutBuffer):
             self.to_torch(flat(self.advantages)[rows]),
             self.to_torch(flat(self.returns)[rows]),
             self.to_torch(flat(self.expert_actions)[rows]),
+            self.to_torch(flat(self.gaussian_actions)[rows]),
         )

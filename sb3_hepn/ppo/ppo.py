@@ -372,7 +372,7 @@ class HEPNPPO(OnPolicyAlgorithm):
         no_values = th.zeros(env.num_envs)  # filled in after the loop
         while n_steps < n_rollout_steps:
             with th.inference_mode():
-                actions, log_probs = self.policy.actions_and_log_prob(obs_as_tensor(self._last_obs, self.device))
+                actions, log_probs, gaussian = self.policy.sample_actions(obs_as_tensor(self._last_obs, self.device))
             actions = actions.cpu().numpy()
             clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)
             new_obs, rewards, dones, infos = env.step(clipped_actions)
@@ -395,6 +395,8 @@ class HEPNPPO(OnPolicyAlgorithm):
                 no_values,
                 log_probs,
                 expert_actions=expert_actions,
+                # Deviation: a squashed action's Gaussian sample too, so training evaluates it exactly
+                gaussian_actions=None if gaussian is None else gaussian.cpu().numpy(),
             )
             n_steps += 1
             self._last_obs = new_obs  # type: ignore[assignment]
@@ -437,7 +439,12 @@ class HEPNPPO(OnPolicyAlgorithm):
         :param team_size: the rows come in whole teams of this many agents (``None``: row by row)
         """
         chunk = batch.chunk(rows)
-        evaluation = self.policy.evaluate_actions_normalized(chunk.observations, chunk.actions, team_size)
+        if self.policy.action_squash is None:
+            evaluation = self.policy.evaluate_actions_normalized(chunk.observations, chunk.actions, team_size)
+        else:  # at the Gaussian samples the rollout drew, not at f^-1(a)
+            evaluation = self.policy.evaluate_actions_normalized(
+                chunk.observations, chunk.actions, team_size, gaussian_actions=chunk.gaussian_actions
+            )
         # Deviation from PPO: old values are stored de-normalised (for GAE) and re-normalised here
         chunk = chunk._replace(
             returns=self.policy.normalize_values(chunk.returns),
