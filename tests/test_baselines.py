@@ -276,6 +276,16 @@ def test_every_method_takes_nearest_neighbour_observations(algo: str) -> None:
             HEPNPPO(spec.policy, venv, n_steps=4, seed=0)
         return
     policy_kwargs = dict(layout=venv.layout, **spec.policy_fixed)
+    if spec.off_policy:  # HEPNSAC: whole teams of 7 from the replay buffer, 2 updates
+        model = spec.algorithm(
+            spec.policy, venv, buffer_size=64, learning_starts=0, batch_size=2, train_freq=2, seed=0,
+            policy_kwargs=policy_kwargs, **spec.fixed,
+        )  # fmt: skip
+        assert type(model.policy) is spec.policy_class and model.replay_buffer.team_size == 7
+        assert all(getattr(model.policy, key) == value for key, value in spec.policy_fixed.items())
+        model.learn(2 * 2 * venv.num_envs)
+        assert model._n_updates == 2 and all(th.isfinite(p).all() for p in model.policy.parameters())
+        return
     model = HEPNPPO(spec.policy, venv, n_steps=4, n_epochs=1, seed=0, policy_kwargs=policy_kwargs, **spec.fixed)
     assert all(getattr(model.policy, key) == value for key, value in spec.policy_fixed.items())
     model.learn(2 * 4 * venv.num_envs)

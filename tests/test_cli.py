@@ -361,12 +361,16 @@ def test_shipped_configs_are_valid():
     from sb3_hepn.run.config import default_config, load_config
     from sb3_hepn.run.models import build_model
 
-    guided = []
+    guided, off_policy = [], []
     for task in REGISTRY:
         for algo in ALGOS:
             config = load_config(default_config(task), task, algo)
             model = build_model(config, seed=0)
             assert config.n_timesteps >= 1e5 and type(model.policy) is ALGOS[algo].policy_class
+            if ALGOS[algo].off_policy:  # HEPNSAC: the shared &sac settings, on whole-team replay
+                _check_shipped_sac(task, algo, config, model)
+                off_policy.append(algo)
+                continue
             if algo == "sb3-ppo":  # SB3's own PPO on local rows: its defaults but the rollout
                 layout = model.env.layout
                 assert layout.critic is None and model.observation_space.shape == (layout.actor.size,)
@@ -383,6 +387,36 @@ def test_shipped_configs_are_valid():
             assert load_config(default_config(task), task, algo, preset="table1").algo_kwargs["n_steps"] == 200
             assert model.partition_coef == (0.0 if algo == "hepn-nopart" else 1.0)
     assert guided == [("resource_collection", "hepn")]
+    assert off_policy == ["mlp-sac", "egnn-sac", "hepn-sac-norm", "hepn-sac"] * len(REGISTRY)
+
+
+def _check_shipped_sac(task, algo, config, model) -> None:
+    """A shipped HEPNSAC section: its replay and update settings, whole teams of the task's N, the
+    method's own networks and Q form, a replay buffer within memory, and the presets' rule."""
+    from sb3_hepn.run.config import MAX_BUFFER_BYTES, ConfigError, default_config, load_config
+    from sb3_hepn.sac import HEPNSAC, TeamReplayBuffer
+
+    n = config.env_kwargs["n_agents"]
+    assert isinstance(model, HEPNSAC) and config.n_timesteps == 1e5 and "n_steps" not in config.algo_kwargs
+    assert (model.buffer_size, model.learning_starts, model.batch_size) == (200_000, 4000, 64)
+    assert (model.train_freq.frequency, model.train_freq.unit.value, model.gradient_steps) == (2, "step", 1)
+    assert model.learning_rate == 1e-3 and model.lr_schedule(0.5) == 1e-3
+    assert model.ent_coef == "auto" and model.log_ent_coef is not None and model.target_entropy == -2.0
+    buffer = model.replay_buffer
+    assert isinstance(buffer, TeamReplayBuffer) and buffer.team_size == n and buffer.n_copies == config.n_envs
+    assert buffer.observations.nbytes + buffer.next_observations.nbytes <= MAX_BUFFER_BYTES
+    assert model.policy.team_size == n and model.policy.layout is model.env.layout
+    expected = {"hepn-sac": ("hepn", "graph"), "hepn-sac-norm": ("hepn", "norm"), "egnn-sac": ("egnn", "graph")}
+    if algo in expected:
+        assert (model.policy.network, model.policy.q_form) == expected[algo]
+    else:
+        assert model.policy.net_arch == [256, 256]
+    # learning starts within the first tenth of the budget, and the buffer holds all of it
+    assert model.learning_starts <= config.n_timesteps / 10 and model.buffer_size >= config.n_timesteps
+    with pytest.raises(ConfigError, match=f"--preset table1: .*{algo} is off-policy"):
+        load_config(default_config(task), task, algo, preset="table1")
+    plain = load_config(default_config(task), task, algo, preset="reward_only")
+    assert plain.to_yaml_dict() == config.to_yaml_dict()  # nothing to undo: it learns from the reward alone
 
 
 def test_bad_arguments_fail_before_any_work(tmp_path, capsys):

@@ -41,7 +41,7 @@ from sb3_hepn.run.config import (
     parse_overrides,
     read_run_config,
 )
-from sb3_hepn.run.schema import ALGO_FIELDS, MAX_REPR_CHARS, POLICY_FIELDS, ZOO_FIELDS, Field, short_repr
+from sb3_hepn.run.schema import ALGO_FIELDS, MAX_REPR_CHARS, POLICY_FIELDS, SAC_FIELDS, ZOO_FIELDS, Field, short_repr
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the most seconds one refusal (or one accepted config) may take
@@ -56,6 +56,15 @@ FREE = [name for name, spec in ALGOS.items() if not spec.fixed]
 def _section(**lines: str) -> str:
     """The lines of a method section: :data:`BASE` with ``lines`` (yaml text) instead or added."""
     return "".join(f"    {key}: {text}\n" for key, text in {**BASE, **lines}.items())
+
+
+def _section_of(algo: str, **lines: str) -> str:
+    """:func:`_section` for the method ``algo``: an off-policy one (HEPNSAC) has a small replay
+    buffer instead of the rollout's ``n_steps``."""
+    if not ALGOS[algo].off_policy:
+        return _section(**lines)
+    base = {**{k: v for k, v in BASE.items() if k != "n_steps"}, "buffer_size": "1000"}
+    return "".join(f"    {key}: {text}\n" for key, text in {**base, **lines}.items())
 
 
 def _flow(value: Any) -> str:
@@ -266,11 +275,18 @@ def test_config_error_and_short_repr_are_bounded() -> None:
 # ------------------------------------------------------------------ 3. numbers written as strings
 NUMERIC = sorted(
     [("algo", k, f) for k, f in ALGO_FIELDS.items() if f.kind in ("int", "float", "schedule")]
+    + [("sac", k, f) for k, f in SAC_FIELDS.items() if f.kind in ("int", "count", "float", "schedule", "auto")]
     + [("zoo", k, f) for k, f in ZOO_FIELDS.items()]
     + [("policy", k, f) for k, f in POLICY_FIELDS.items() if f.kind in ("int", "float")],
     key=lambda item: item[1],
 )
 NUMERIC = [item for item in NUMERIC if item[1] not in ("expert", "imitation_coef")]  # paired: see _check_expert
+
+
+def _algo_for(where: str, key: str, rng: np.random.Generator) -> str:
+    """The method a generated case sets ``key`` of: one whose policy takes it, HEPNSAC's
+    hepn-sac for its own fields (``"sac"``), else hepn."""
+    return _method_for(key, rng) if where == "policy" else "hepn-sac" if where == "sac" else "hepn"
 
 
 def _in_range(field: Field, number: float) -> bool:
@@ -305,7 +321,7 @@ def test_numbers_written_as_strings_are_numbers(tmp_path) -> None:
     for case in range(160):
         where, key, field = NUMERIC[int(rng.integers(len(NUMERIC)))]
         text = _number_text(field, rng)
-        algo = _method_for(key, rng) if where == "policy" else "hepn"
+        algo = _algo_for(where, key, rng)
         lin = field.kind == "schedule" and rng.random() < 0.3
         written = f"lin_{text}" if lin else text
         entry = f"policy_kwargs:{{{key}: {written}}}" if where == "policy" else f"{key}:{written}"
@@ -315,7 +331,7 @@ def test_numbers_written_as_strings_are_numbers(tmp_path) -> None:
         else:  # in a file, a plain scalar
             path = tmp_path / f"n{case}.yml"
             lines = {"policy_kwargs": f"{{{key}: {written}}}"} if where == "policy" else {key: written}
-            path.write_text(f"rendezvous_v0:\n  {algo}:\n{_section(**lines)}")
+            path.write_text(f"rendezvous_v0:\n  {algo}:\n{_section_of(algo, **lines)}")
             config = load_config(path, "rendezvous", algo)
         assert time.perf_counter() - start < CASE_SECONDS
         if where == "policy":
@@ -351,7 +367,7 @@ def test_nan_inf_and_bad_number_strings_are_refused(tmp_path, capsys) -> None:
         text = bad[int(rng.integers(len(bad)))]
         if field.kind in ("int", "count") and rng.random() < 0.3:
             text = f"{int(rng.integers(1, 10))}.5e0"  # not integral
-        algo = _method_for(key, rng) if where == "policy" else "hepn"
+        algo = _algo_for(where, key, rng)
         runs = tmp_path / f"runs{case}"
         entry = f"policy_kwargs:{{{key}: {text}}}" if where == "policy" else f"{key}:{text}"
         message = _refused(capsys, _train(runs, "--hyperparams", entry, algo=algo), runs)
@@ -400,7 +416,7 @@ def test_bad_overrides_name_the_option(tmp_path, capsys) -> None:
             where, key, field = fields[int(rng.integers(len(fields)))]
             options = WRONG[field.kind]
             text = options[int(rng.integers(len(options)))]
-            algo = _method_for(key, rng) if where == "policy" else "hepn"
+            algo = _algo_for(where, key, rng)
             entry = f"policy_kwargs:{{{key}: {text}}}" if where == "policy" else f"{key}:{text}"
             message = _refused(capsys, _train(runs, "--hyperparams", entry, task=task, algo=algo), runs)
             label = f"--hyperparams policy_kwargs.{key}" if where == "policy" else f"--hyperparams {key}"
@@ -424,8 +440,16 @@ def test_every_other_policy_is_refused_with_its_method(tmp_path, capsys) -> None
     pairs = [(algo, policy) for algo in ALGOS for policy in policies if policy != ALGOS[algo].policy]
     cases = 0
     for algo, policy in pairs:
-        own = ALGOS[algo].policy
-        methods = [name for name, spec in ALGOS.items() if spec.policy == policy]
+        own, trainer = ALGOS[algo].policy, ALGOS[algo].algorithm
+        trained = [name for name, spec in ALGOS.items() if spec.policy == policy]
+        # the methods of the same trainer (the alias MlpPolicy is mlp's, sb3-ppo's and mlp-sac's),
+        # else of the same kind (on- or off-policy), else every method of that policy
+        methods = (
+            [name for name in trained if ALGOS[name].algorithm is trainer]
+            or [name for name in trained if ALGOS[name].off_policy == ALGOS[algo].off_policy]
+            or trained
+        )
+        assert methods and all(ALGOS[name].policy == policy for name in methods)
         expected = f"{algo} trains {own}; {policy} is the method {' or '.join(methods)} (--algo {methods[-1]})"
         for place in ("hyperparams", "section", "defaults"):
             runs = tmp_path / f"runs{cases}"

@@ -184,7 +184,12 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_unguided_configs
         for algo in ALGOS:
             shipped = load_config(default_config(task), task, algo)
             plain = load_config(default_config(task), task, algo, preset="reward_only")
-            assert plain.algo_kwargs.get("expert") is None and plain.algo_kwargs["imitation_coef"] == 0.0
+            if ALGOS[algo].off_policy:  # HEPNSAC has no guidance to undo: the preset changes nothing
+                assert plain.to_yaml_dict() == shipped.to_yaml_dict(), (task, algo)
+                continue
+            takes_expert = "imitation_coef" in inspect.signature(ALGOS[algo].algorithm.__init__).parameters
+            assert plain.algo_kwargs.get("expert") is None
+            assert plain.algo_kwargs.get("imitation_coef") == (0.0 if takes_expert else None), (task, algo)
             if shipped.algo_kwargs.get("expert") is None:
                 assert not set(preset) & (set(shipped.algo_kwargs) | set(shipped.policy_kwargs)), (task, algo)
                 assert section(plain) == section(shipped), (task, algo)

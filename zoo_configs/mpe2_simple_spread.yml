@@ -22,3 +22,15 @@ mpe2_simple_spread_v4:
   sb3-ppo: {n_steps: 200, batch_size: 400}  # SB3's own PPO("MlpPolicy") on local observations, else its defaults
   esp: {}                         # the MLP with O(2) augmentation and a consistency loss
   gcs: {}                         # GCS: DAG generator, depth <= 3, the MLP actor after its parents
+  # Off-policy: HEPNSAC, SB3's SAC on whole-team replay samples (defaults' n_steps and
+  # gradient_chunk_size are not its keys). The four SAC methods share hepn-sac's settings (&sac).
+  hepn-sac: &sac                  # HEPN actor; HEPN Q critics reading the actions as a vector channel
+    n_timesteps: !!float 1e5      # agent-steps: off-policy reuses each sample (PPO's budget is above)
+    buffer_size: 200000           # replay rows (agent transitions): 16,666 env steps of 12 rows
+    learning_starts: 4000         # rows of uniform actions in the disc before the first update
+    batch_size: 64                # teams per gradient step (64 x 3 = 192 rows)
+    learning_rate: !!float 1e-3   # actor, Q critics and the learned entropy temperature
+    train_freq: 2                 # VecEnv steps between updates, one gradient step each
+  hepn-sac-norm: *sac             # HEPN actor; the supplement's phi_Q(H_out, ||a||) Q critics
+  egnn-sac: *sac                  # flat EGN actor and action-graph EGN Q critics (no hierarchy)
+  mlp-sac: *sac                   # MLP actor and MLP Q critics [256, 256] (not equivariant)

@@ -49,8 +49,6 @@ import envs
 from envs import REGISTRY, make_parallel_env, task_of
 from envs.scripted import EXPERTS
 from sb3_hepn.run.schema import (
-    ALGO_FIELDS,
-    POLICY_FIELDS,
     ZOO_FIELDS,
     Field,
     FieldError,
@@ -74,7 +72,7 @@ MAX_MESSAGE_CHARS = 400
 #: envs' own limits (envs.validation), so that a run, and an evaluation of whole episodes, ends in
 #: reasonable time (the learning grids go to N = 16, 2N of their largest teams)
 MAX_AGENTS, MAX_ENTITIES, MAX_CYCLES = 64, 64, 10_000
-#: the most VecEnv rows (copies x agents), and the largest rollout buffer (bytes of observations)
+#: the most VecEnv rows (copies x agents), and the largest rollout or replay buffer (bytes of observations)
 MAX_ROWS, MAX_BUFFER_BYTES = 65_536, 4e9
 #: the largest seed of a run (numpy's and torch's seeding; the command line's ``--seed`` too)
 MAX_SEED = 2**31 - 1
@@ -120,6 +118,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "partition_coef": 1.0,
         "policy_kwargs": {"log_std_init": -0.5},
     },
+}
+#: what each preset is to the off-policy methods (HEPNSAC's), whose trainer none of them
+#: describes: ``None``, it changes nothing for them (``reward_only``: they have no expert
+#: guidance to undo, and keep their own trainer's settings); else why it is refused for them
+OFF_POLICY_PRESETS: dict[str, str | None] = {
+    "table1": "the supplement's Table 1 is the on-policy trainer's (HEPNPPO's) settings",
+    "reward_only": None,
 }
 #: the key of an env id's shared settings
 DEFAULTS_KEY = "defaults"
@@ -426,7 +431,8 @@ def load_config(
         validated like the file's; their messages name the option (:data:`HYPERPARAMS_OPTION`, and
         :data:`ENV_KWARGS_OPTION` for the keys of ``env_kwargs``), not the file
     :param preset: a name of :data:`PRESETS`, whose settings win over the file's (``table1``: the
-        supplement's Table 1 for the trainer)
+        supplement's Table 1 for the trainer); for an off-policy method, what
+        :data:`OFF_POLICY_PRESETS` says (``reward_only`` changes nothing, ``table1`` is refused)
     """
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r} (expected one of {', '.join(PRESETS)})")
@@ -454,11 +460,19 @@ def load_config(
     if not isinstance(section, dict):
         raise ConfigError(f"{path}: {env_id(task)}: no mapping for algo {short_repr(algo)}")
     # a key of `defaults` or of a preset that the method's algorithm does not take (SB3's plain PPO
-    # has no gradient_chunk_size) is not for it; one the method fixes (hepn-nopart's partition_coef)
-    # is left to the method. A section's own keys are all checked.
-    takes = set(_parameters(ALGOS[algo].algorithm.__init__)) | set(ZOO_KEYS)
-    shared = {k: v for k, v in shared.items() if k in takes or k not in ALGO_FIELDS}
-    settings = {k: v for k, v in PRESETS.get(preset or "", {}).items() if k not in ALGOS[algo].fixed and k in takes}
+    # has no gradient_chunk_size, HEPNSAC no n_steps) is not for it; one the method fixes
+    # (hepn-nopart's partition_coef) is left to the method. A section's own keys are all checked.
+    spec = ALGOS[algo]
+    takes = set(_parameters(spec.algorithm.__init__)) | set(ZOO_KEYS)
+    trainer_keys = {key for other in ALGOS.values() for key in other.algo_fields}
+    shared = {k: v for k, v in shared.items() if k in takes or k not in trainer_keys}
+    if preset is not None and spec.off_policy and OFF_POLICY_PRESETS[preset] is not None:
+        raise ConfigError(
+            f"--preset {preset}: {OFF_POLICY_PRESETS[preset]}; {algo} is off-policy "
+            f"({spec.algorithm.__name__}): drop --preset"
+        )
+    chosen = {} if spec.off_policy else PRESETS.get(preset or "", {})
+    settings = {k: v for k, v in chosen.items() if k not in spec.fixed and k in takes}
     merged = merge_section(merge_section(shared, section), settings)
     merged = merge_section(merged, overrides or {})
     return validate_section(merged, task, algo, f"{path}: {env_id(task)}.{algo}", _origins(overrides or {}))
@@ -551,14 +565,15 @@ def validate_section(
     for cls in inspect.getmro(aliases[policy]):
         if "__init__" in vars(cls):
             policy_params = {**_parameters(cls.__init__), **policy_params}
+    policy_fields, algo_fields = spec.policy_fields, spec.algo_fields
     for key in policy_kwargs:
-        if key not in policy_params or key not in POLICY_FIELDS:
+        if key not in policy_params or key not in policy_fields:
             raise ConfigError(f"{at.parent(f'policy_kwargs.{key}')}: unknown key {short_repr(key)}")
         if key in spec.policy_fixed:
             fixed = spec.policy_fixed[key]
             raise ConfigError(f"{at.key(f'policy_kwargs.{key}')}: fixed to {fixed!r} by the method {algo!r}")
     policy_kwargs = {
-        key: _checked(POLICY_FIELDS[key], value, at.key(f"policy_kwargs.{key}")) for key, value in policy_kwargs.items()
+        key: _checked(policy_fields[key], value, at.key(f"policy_kwargs.{key}")) for key, value in policy_kwargs.items()
     }
     default_optimizer = policy_params["optimizer_class"].default if "optimizer_class" in policy_params else None
     _check_optimizer(policy_kwargs, default_optimizer, at)
@@ -568,13 +583,22 @@ def validate_section(
     for key, value in section.items():
         if key in ZOO_KEYS:
             continue
-        if key not in algo_params or key not in ALGO_FIELDS:
-            raise ConfigError(f"{at.parent(str(key))}: unknown key {short_repr(key)}")
+        if key not in algo_params or key not in algo_fields:
+            others = [
+                other.algorithm.__name__
+                for other in ALGOS.values()
+                if other.algorithm is not spec.algorithm
+                and key in other.algo_fields
+                and key in _parameters(other.algorithm.__init__)
+            ]
+            whose = f" (a key of {others[0]}, not of {spec.algorithm.__name__})" if others else ""
+            raise ConfigError(f"{at.parent(str(key))}: unknown key {short_repr(key)}{whose}")
         if key in spec.fixed:
             raise ConfigError(f"{at.key(key)}: fixed to {spec.fixed[key]!r} by the method {algo!r}")
-        algo_kwargs[key] = _checked(ALGO_FIELDS[key], value, at.key(key))
+        algo_kwargs[key] = _checked(algo_fields[key], value, at.key(key))
     _check_expert(task, env, algo_kwargs, at)
-    _check_resources(env, n_envs, algo_kwargs.get("n_steps", algo_params["n_steps"].default), at)
+    buffer = "buffer_size" if spec.off_policy else "n_steps"
+    _check_resources(env, n_envs, algo_kwargs.get(buffer, algo_params[buffer].default), at, spec.off_policy)
     return RunConfig(task, algo, env_id(task), n_timesteps, policy, n_envs, env_kwargs, policy_kwargs, algo_kwargs)
 
 
@@ -582,14 +606,22 @@ def _check_policy(policy: Any, algo: str, label: str) -> str:
     """The method's own policy: a method is defined by its policy (``--algo`` picks it)."""
     from sb3_hepn.run.algos import ALGOS
 
-    own = ALGOS[algo].policy
-    if not isinstance(policy, str) or policy not in ALGOS[algo].algorithm.policy_aliases:
+    spec = ALGOS[algo]
+    own = spec.policy
+    if isinstance(policy, str) and policy == own:
+        return policy
+    trained = [name for name, other in ALGOS.items() if other.policy == policy]
+    if not isinstance(policy, str) or (policy not in spec.algorithm.policy_aliases and not trained):
         raise ConfigError(f"{label}: unknown policy {short_repr(policy)} ({algo} trains {own})")
-    if policy != own:
-        methods = [name for name, spec in ALGOS.items() if spec.policy == policy]
-        other = f"the method {' or '.join(methods)} (--algo {methods[-1]})" if methods else "no method's policy"
-        raise ConfigError(f"{label}: {algo} trains {own}; {policy} is {other}")
-    return policy
+    # the methods of the same trainer, else of the same kind (on- or off-policy), else any: the
+    # alias MlpPolicy is mlp's, sb3-ppo's and mlp-sac's
+    methods = (
+        [name for name in trained if ALGOS[name].algorithm is spec.algorithm]
+        or [name for name in trained if ALGOS[name].off_policy == spec.off_policy]
+        or trained
+    )
+    other = f"the method {' or '.join(methods)} (--algo {methods[-1]})" if methods else "no method's policy"
+    raise ConfigError(f"{label}: {algo} trains {own}; {policy} is {other}")
 
 
 def _check_optimizer(policy_kwargs: dict[str, Any], default: type | None, at: _Where) -> None:
@@ -628,15 +660,34 @@ def _check_expert(task: str, env: Any, algo_kwargs: dict[str, Any], at: _Where) 
         )
 
 
-def _check_resources(env: Any, n_envs: int, n_steps: int, at: _Where) -> None:
-    """Fail at once, with the numbers, on a run that would allocate more than the limits."""
+def _check_resources(env: Any, n_envs: int, length: int, at: _Where, off_policy: bool = False) -> None:
+    """Fail at once, with the numbers, on a run that would allocate more than the limits.
+
+    :param env: the task's env
+    :param n_envs: env copies
+    :param length: the rollout's ``n_steps`` (on-policy), or the replay buffer's ``buffer_size``
+        in rows (off-policy: it stores each row's observation and next observation)
+    :param at: how messages name the keys
+    :param off_policy: ``length`` is a replay buffer's
+    """
     rows = n_envs * env.n_agents
     if rows > MAX_ROWS:
         raise ConfigError(
             f"{at.key('n_envs')}: {n_envs} copies x {env.n_agents} agents = {rows:,} rows, "
             f"more than the limit of {MAX_ROWS:,}"
         )
-    size = 4 * n_steps * rows * (env.observation_layout.size + env.global_layout.size)
+    row_size = env.observation_layout.size + env.global_layout.size
+    if off_policy:
+        size = 4 * 2 * length * row_size
+        if size > MAX_BUFFER_BYTES:
+            raise ConfigError(
+                f"{at.key('buffer_size')}: the replay buffer would hold {size / 1e9:.1f} GB of observations "
+                f"(buffer_size {length:,} rows x 2 x {row_size} values x 4 bytes), more than "
+                f"{MAX_BUFFER_BYTES / 1e9:g} GB"
+            )
+        return
+    n_steps = length
+    size = 4 * n_steps * rows * row_size
     if size > MAX_BUFFER_BYTES:
         raise ConfigError(
             f"{at.key('n_steps')}: the rollout buffer would hold {size / 1e9:.1f} GB of observations "

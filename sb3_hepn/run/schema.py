@@ -1,15 +1,18 @@
 """The declared type and range of every config value: one schema for the yaml files, the
 command line's ``--hyperparams`` and a run's ``config.yml``.
 
-Each key that a method section may set (the RL Zoo keys, every argument of ``HEPNPPO`` and of
-every policy) has a :class:`Field`; :func:`check` turns a value read from yaml into the Python
-value the constructors take, or raises :class:`FieldError` with a one-line reason (values
-quoted through :func:`short_repr`, at most :data:`MAX_REPR_CHARS` characters), and
-:func:`to_yaml` turns it back. A number field also takes a number written as a string: PyYAML
-reads YAML 1.1, where ``1e-3`` and ``5E-4`` (no dot) are strings (:func:`number_from_text`).
-Names stand for classes (``activation_fn: Tanh``, ``optimizer_class: AdamW``) through fixed
-tables: nothing is ever evaluated. The upper limits are resource limits: a value beyond them
-fails at once instead of allocating for minutes.
+Each key that a method section may set (the RL Zoo keys, every argument of ``HEPNPPO``, of
+``HEPNSAC`` and of every policy) has a :class:`Field`; a key that the two trainers read
+differently (``ent_coef``: a number to ``HEPNPPO``, also ``"auto"`` to ``HEPNSAC``;
+``batch_size``: rows or teams) has a field per trainer (:data:`ALGO_FIELDS`, :data:`SAC_FIELDS`,
+and :data:`SAC_POLICY_FIELDS` for their policies; ``sb3_hepn.run.algos`` says which a method
+reads). :func:`check` turns a value read from yaml into the Python value the constructors take,
+or raises :class:`FieldError` with a one-line reason (values quoted through :func:`short_repr`,
+at most :data:`MAX_REPR_CHARS` characters), and :func:`to_yaml` turns it back. A number field
+also takes a number written as a string: PyYAML reads YAML 1.1, where ``1e-3`` and ``5E-4`` (no
+dot) are strings (:func:`number_from_text`). Names stand for classes (``activation_fn: Tanh``,
+``optimizer_class: AdamW``) through fixed tables: nothing is ever evaluated. The upper limits
+are resource limits: a value beyond them fails at once instead of allocating for minutes.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from envs.scripted import EXPERTS
 from sb3_hepn.nn.hepn import READOUTS
 from sb3_hepn.nn.hierarchy import PARTITIONS
 from sb3_hepn.policies.base import ACTION_SQUASHES
+from sb3_hepn.sac.critics import Q_FORMS
+from sb3_hepn.sac.policies import NETWORKS
 
 #: names the configs may use for classes
 ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -101,13 +106,17 @@ class Field:
 
     :param kind: ``"int"``, ``"count"`` (an integer, also written as an integral float like
         ``!!float 2e5``), ``"float"``, ``"bool"``, ``"choice"``, ``"schedule"`` (a number or
-        ``lin_<number>``), ``"widths"`` (a list of layer sizes, or ``{pi: [...], vf: [...]}``),
+        ``lin_<number>``), ``"auto"`` (a number or one of the words of ``choices``; a word ending
+        in ``_`` takes a positive number after it: ``auto_0.1``), ``"widths"`` (a list of layer
+        sizes, or a mapping of the two names of ``choices`` to lists: ``{pi: [...], vf: [...]}``),
         ``"activation"``, ``"optimizer"`` or ``"optimizer_kwargs"``
     :param low: smallest allowed number
     :param high: largest allowed number
     :param open_low: ``low`` itself is not allowed
     :param optional: ``None`` (yaml ``null``) is allowed
-    :param choices: the allowed strings of a ``"choice"``
+    :param choices: the allowed strings of a ``"choice"``, the words of an ``"auto"``, the keys of
+        the mapping form of ``"widths"``
+    :param also: integers allowed besides the range of an ``"int"`` (``gradient_steps: -1``)
     """
 
     kind: str
@@ -116,24 +125,29 @@ class Field:
     open_low: bool = False
     optional: bool = False
     choices: tuple[str, ...] = ()
+    also: tuple[int, ...] = ()
 
     def describe(self) -> str:
         if self.kind == "choice":
             return f"one of {list(self.choices)}"
         left = "(" if self.open_low else "["
-        bounds = f" in {left}{self.low:g}, {self.high:g}]" if self.kind in ("int", "count", "float", "schedule") else ""
+        numeric = ("int", "count", "float", "schedule", "auto")
+        bounds = f" in {left}{self.low:g}, {self.high:g}]" if self.kind in numeric else ""
         names = {
             "count": "an integer",
             "int": "an integer",
             "float": "a number",
             "bool": "true or false",
             "schedule": "a number or lin_<number>",
-            "widths": "a list of layer sizes",
+            "auto": " or ".join(w + "<number>" if w.endswith("_") else w for w in self.choices) + " or a number",
+            "widths": "a list of layer sizes"
+            + (f" or {{{': [...], '.join(self.choices)}: [...]}}" if self.choices else ""),
             "activation": f"one of {sorted(ACTIVATIONS)}",
             "optimizer": f"one of {sorted(OPTIMIZERS)}",
             "optimizer_kwargs": "a mapping of optimizer arguments",
         }
-        return names[self.kind] + bounds + (" or null" if self.optional else "")
+        extra = "".join(f" or {value}" for value in self.also)
+        return names[self.kind] + bounds + extra + (" or null" if self.optional else "")
 
 
 def _positive(high: float, optional: bool = False) -> Field:
@@ -179,6 +193,25 @@ ALGO_FIELDS: dict[str, Field] = {
     "stats_window_size": Field("int", 1, 1_000_000),
 }
 
+#: ``HEPNSAC``'s constructor arguments that a config may set (the off-policy methods). Its own
+#: fields where a key of :data:`ALGO_FIELDS` means something else to it: ``batch_size`` counts
+#: teams and is required, ``ent_coef`` may be learned (``auto``, ``auto_<initial value>``)
+SAC_FIELDS: dict[str, Field] = {
+    "learning_rate": Field("schedule", 0.0, 1.0, open_low=True),
+    "buffer_size": Field("count", 1, 1e9),  # rows (agent transitions); the memory is checked too
+    "learning_starts": Field("count", 0, 1e12),  # rows collected before the first update
+    "batch_size": Field("int", 1, 1_000_000),  # teams per gradient step (batch_size x N rows)
+    "tau": Field("float", 0.0, 1.0, open_low=True),
+    "gamma": Field("float", 0.0, 1.0, open_low=True),
+    "train_freq": Field("int", 1, 1_000_000),  # VecEnv steps between updates
+    "gradient_steps": Field("int", 1, 100_000, also=(-1,)),  # -1: as many as VecEnv steps collected
+    "ent_coef": Field("auto", 0.0, 1e3, choices=("auto", "auto_")),
+    "target_update_interval": Field("int", 1, 1_000_000),
+    "target_entropy": Field("auto", -1e3, 1e3, choices=("auto",)),
+    "partition_coef": _nonnegative(1e6),
+    "stats_window_size": Field("int", 1, 1_000_000),
+}
+
 #: every policy argument that a config may set (a policy accepts the ones in its signature)
 POLICY_FIELDS: dict[str, Field] = {
     # MAPPOPolicy
@@ -189,7 +222,7 @@ POLICY_FIELDS: dict[str, Field] = {
     "optimizer_kwargs": Field("optimizer_kwargs", optional=True),
     "normalize_images": Field("bool"),
     # the MLP and ESP
-    "net_arch": Field("widths", optional=True),
+    "net_arch": Field("widths", optional=True, choices=("pi", "vf")),
     "activation_fn": Field("activation"),
     "ortho_init": Field("bool"),
     "feature_norm": Field("bool"),
@@ -219,6 +252,17 @@ POLICY_FIELDS: dict[str, Field] = {
     "max_depth": Field("int", 1, 64),
     "dag_coef": _nonnegative(1e6),
     "depth_coef": _nonnegative(1e6),
+    # HEPNSAC's policies
+    "network": Field("choice", choices=NETWORKS),
+    "q_form": Field("choice", choices=Q_FORMS),
+    "n_critics": Field("int", 1, 16),
+}
+
+#: the policy arguments of ``HEPNSAC``'s policies: :data:`POLICY_FIELDS`, but an MLP's
+#: ``net_arch`` maps the actor and the Q networks (``{pi: [...], qf: [...]}``, SB3's SAC)
+SAC_POLICY_FIELDS: dict[str, Field] = {
+    **POLICY_FIELDS,
+    "net_arch": Field("widths", optional=True, choices=("pi", "qf")),
 }
 
 
@@ -238,11 +282,13 @@ def _in_range(number: float, field: Field, value: Any) -> None:
         raise FieldError(f"got {short_repr(value)}")
 
 
-def _widths(value: Any) -> list[int] | dict[str, list[int]]:
-    if isinstance(value, dict):
-        if set(value) != {"pi", "vf"}:
-            raise FieldError(f"a mapping needs exactly the keys pi and vf, got {short_repr(sorted(map(str, value)))}")
-        return {key: _widths(value[key]) for key in ("pi", "vf")}  # type: ignore[misc]
+def _widths(value: Any, keys: tuple[str, ...]) -> list[int] | dict[str, list[int]]:
+    if isinstance(value, dict) and keys:
+        if set(value) != set(keys):
+            raise FieldError(
+                f"a mapping needs exactly the keys {' and '.join(keys)}, got {short_repr(sorted(map(str, value)))}"
+            )
+        return {key: _widths(value[key], ()) for key in keys}  # type: ignore[misc]
     if not isinstance(value, list) or not 1 <= len(value) <= MAX_LAYERS:
         raise FieldError(f"got {short_repr(value)}")
     for size in value:
@@ -269,6 +315,23 @@ def _optimizer_kwargs(value: Any) -> dict[str, Any]:
             raise FieldError(f"{key}: got {short_repr(item)}")
         kwargs[key] = numbers if isinstance(item, list) else numbers[0]
     return kwargs
+
+
+def _auto(field: Field, value: Any) -> str | float:
+    """An ``"auto"`` field's value: one of its words (``"auto"``), a word ending in ``_`` and a
+    positive number within the range (``"auto_0.1"``, kept as the string SB3 reads), or a number
+    within the range."""
+    if isinstance(value, str) and value in field.choices and not value.endswith("_"):
+        return value
+    for word in field.choices:
+        if word.endswith("_") and isinstance(value, str) and value.startswith(word):
+            number = number_from_text(value[len(word) :])
+            if number is None or not 0 < number <= field.high:
+                raise FieldError(f"got {short_repr(value)} (the number after {word} must be in (0, {field.high:g}])")
+            return value
+    number = _number(value)
+    _in_range(number, field, value)
+    return float(number)
 
 
 def check(field: Field, value: Any) -> Any:
@@ -307,14 +370,17 @@ def _convert(field: Field, value: Any) -> Any:
         number = _number(value)  # a string spelling an integer ("3e2") is already an int
         if isinstance(number, float) and not (kind == "count" and number.is_integer()):
             raise FieldError(f"got {type(value).__name__} {short_repr(value)}")
-        _in_range(number, field, value)
+        if number not in field.also:
+            _in_range(number, field, value)
         return int(number)
     if kind == "float":
         number = _number(value)
         _in_range(number, field, value)
         return float(number)
+    if kind == "auto":
+        return _auto(field, value)
     if kind == "widths":
-        return _widths(value)
+        return _widths(value, field.choices)
     if kind in ("activation", "optimizer"):
         table = ACTIVATIONS if kind == "activation" else OPTIMIZERS
         if isinstance(value, type) and value in table.values():  # already converted (Python callers)
