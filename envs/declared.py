@@ -157,6 +157,9 @@ class DeclaredEnv(BaseParallelWrapper):
         self.observation_layout = layout.graph_layout()
         self._types = np.array([NODE_TYPES.index(s.node_type) for s in layout.slots])
         self._entities = [k for k, s in enumerate(layout.slots) if s.node_type != "agent"]
+        # row i: the other agents in index order (the global view's agent slots)
+        index = np.arange(self.n_agents)
+        self._others = np.stack([np.delete(index, i) for i in index]).reshape(self.n_agents, self.n_agents - 1)
         self.global_layout = (
             None
             if layout.position is None
@@ -241,7 +244,7 @@ class DeclaredEnv(BaseParallelWrapper):
             raise ValueError("layout.position: the global state needs the observer's position columns")
         d, layout, raw, n = self.declared, self.global_layout, self._raw, self.n_agents
         pos, vel = self._columns(raw, d.position), self._columns(raw, d.velocity)
-        others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.int64).reshape(n, n - 1)
+        others = self._others
         rel_agents = pos[others] - pos[:, None]  # (N, N-1, 2)
         local = self.observation_rows[:, EGO_DIM:].reshape(n, -1, self.observation_layout.slot_dim)
         f = layout.offsets()
