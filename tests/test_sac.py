@@ -3,6 +3,7 @@ its time-limit handling against SB3's, a short learn on Rendezvous and Pursuit, 
 
 from __future__ import annotations
 
+import json
 import math
 
 import gymnasium as gym
@@ -409,3 +410,64 @@ def test_constructor_checks():
     box = make_vec_env("rendezvous", 1, dict(n_agents=N_AGENTS, v_max=(1.0, 0.5)))
     with pytest.raises(ValueError, match=r"\[-v, v\]\^n"):
         HEPNSAC("MlpPolicy", box)
+
+
+# ---------------------------------------------------------------------- ONNX export and the Controller
+@pytest.mark.parametrize("policy", ["HEPNPolicy", "MlpPolicy"])
+def test_onnx_actor_gives_predict_s_commands_and_the_controller_samples_the_policy(policy, tmp_path):
+    """The exported actor's command is ``radial_tanh(v * mean, v)``, the policy's deterministic
+    ``predict``, on real rows of an env with ``v = 2``; the file records the squash and the log-std in
+    the env's units (``log sigma + log v``), so that the Controller's stochastic command, from the file
+    or from the torch policy, is the actor's own sample ``v f(mean + sigma z)`` for the same noise ``z``."""
+    from sb3_hepn import Controller
+    from sb3_hepn.deploy.onnx_export import SACActorView, as_policy, export_actor_onnx, onnx_session
+    from sb3_hepn.policies.distributions import radial_tanh
+    from tests.deploy_helpers import _perturb
+
+    fast = dict(v_max=2.0, visual_range=1.0)
+    env_kwargs = dict(n_agents=N_AGENTS, **fast)
+    venv, _ = _rows("rendezvous", copies=1, **fast)
+    model = _model(venv, policy)
+    _perturb(
+        model.actor.mean_net, {"HEPNPolicy": 0.2, "MlpPolicy": 0.05}[policy], seed=3
+    )  # |commands| up to ~1.2 = 0.6 v
+    with torch.no_grad():
+        model.actor.log_std.fill_(-0.7)
+    method = {"HEPNPolicy": "hepn-sac", "MlpPolicy": "mlp-sac"}[policy]
+    path = export_actor_onnx(model, tmp_path / "actor.onnx", task="rendezvous", env_kwargs=env_kwargs, method=method)
+    session = onnx_session(path)
+    meta = session.get_modelmeta().custom_metadata_map
+    assert meta["sb3_hepn.action_squash"] == "radial_tanh" and meta["sb3_hepn.method"] == method
+    assert meta["sb3_hepn.policy"] == type(model.policy).__name__
+    assert json.loads(meta["sb3_hepn.log_std"]) == pytest.approx([-0.7 + math.log(2.0)], abs=1e-6)  # float32
+
+    _, rows = _rows("rendezvous", copies=3, steps=4, seed=5, **fast)
+    rows = rows.numpy()
+    size = model.policy.layout.actor.size
+    commands = session.run(["action"], {"observation": rows[:, :size]})[0]
+    expected, _ = model.predict(rows, deterministic=True)
+    np.testing.assert_allclose(commands, expected, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(commands, model.policy.predict_local(rows[:, :size]), rtol=0, atol=1e-5)
+    norms = np.linalg.norm(commands, axis=1)
+    assert norms.max() <= 2.0 + 1e-5 and norms.max() > 1.0 and np.std(commands) > 0.1  # beyond the unit disc
+
+    view = as_policy(model)
+    assert isinstance(view, SACActorView) and as_policy(view) is view and view.wrapped is model.policy
+    state = dict(
+        agent_positions=np.random.default_rng(1).uniform(-0.5, 0.5, (N_AGENTS, 2)),
+        agent_velocities=np.random.default_rng(2).uniform(-1.0, 1.0, (N_AGENTS, 2)),
+    )
+    from_file = Controller.from_onnx(path, seed=11)
+    from_torch = Controller(model, make_parallel_env("rendezvous", **env_kwargs), seed=11)
+    np.testing.assert_allclose(from_file.log_std, from_torch.log_std, atol=1e-6)
+    local = Controller.from_onnx(path).observations(**state)[:, :size]  # the rows the controllers act on
+    z = np.random.default_rng(11).standard_normal((N_AGENTS, 2))  # the noise of a controller seeded 11
+    with torch.no_grad():
+        mean = model.actor.mean_net(torch.as_tensor(local))
+        sigma = torch.exp(model.actor.clamped_log_std())
+        sample = model.policy.unscale_action(radial_tanh(mean + sigma * torch.as_tensor(z), 1.0).numpy())
+        deterministic = model.policy.predict_local(local)
+    assert np.abs(sample - deterministic).max() > 0.1  # the noise matters
+    for controller in (from_file, from_torch):
+        np.testing.assert_allclose(controller.act(**state), deterministic, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(controller.act(**state, deterministic=False), sample, rtol=0, atol=1e-4)

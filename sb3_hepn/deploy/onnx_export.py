@@ -13,7 +13,9 @@ float32, with a dynamic batch axis ``B``. By default the output is the **raw** G
 which may lie outside the action box (the envs clip commands to the box, and so does the
 Controller); ``clip=True`` clamps it to the action space's bounds inside the graph. A policy
 with ``action_squash`` exports its deterministic action, the squashed mean ``f(mean)`` (inside
-the disc of radius ``v_max``), and records the squash in ``sb3_hepn.action_squash``.
+the disc of radius ``v_max``), and records the squash in ``sb3_hepn.action_squash``; so does a
+HEPNSAC policy, whose actor always squashes (:class:`SACActorView`: the command
+``radial_tanh(v * mean, v)`` and the log-std in the env's units).
 
 **Identity and integrity.** Every file records what it is for in its ``metadata_props``
 (prefixed ``sb3_hepn.``): the observation layout's slot types (``layout``), and, where the
@@ -47,6 +49,7 @@ import numpy as np
 from envs import NODE_TYPES, REGISTRY, GraphLayout, make_parallel_env
 
 __all__ = [
+    "SACActorView",
     "export_actor_onnx",
     "export_gcs_onnx",
     "check_onnx",
@@ -74,13 +77,94 @@ _FORMAT2_MARKERS = tuple((META_PREFIX + key).encode() for key in ("format", "sha
 
 
 def as_policy(model_or_policy: Any):
-    """The :class:`~sb3_hepn.policies.base.MAPPOPolicy` of a model (``model.policy``) or the policy itself."""
+    """The :class:`~sb3_hepn.policies.base.MAPPOPolicy` of a model (``model.policy``) or the policy
+    itself; for a :class:`~sb3_hepn.HEPNSAC` model or its
+    :class:`~sb3_hepn.sac.policies.TeamSACPolicy`, its actor seen the same way (:class:`SACActorView`)."""
     from sb3_hepn.policies.base import MAPPOPolicy
+    from sb3_hepn.sac.policies import TeamSACPolicy
 
     policy = getattr(model_or_policy, "policy", model_or_policy)
-    if not isinstance(policy, MAPPOPolicy):
-        raise TypeError(f"expected a HEPNPPO model or a MAPPOPolicy, got {type(model_or_policy).__name__}")
-    return policy
+    if isinstance(policy, (MAPPOPolicy, SACActorView)):
+        return policy
+    if isinstance(policy, TeamSACPolicy):
+        return SACActorView(policy)
+    raise TypeError(
+        f"expected a HEPNPPO or HEPNSAC model, a MAPPOPolicy or a TeamSACPolicy, got {type(model_or_policy).__name__}"
+    )
+
+
+class SACActorView:
+    """The actor of a :class:`~sb3_hepn.sac.policies.TeamSACPolicy` as the exporter and the
+    :class:`~sb3_hepn.deploy.controller.Controller` read a MAPPOPolicy's (``actor``,
+    ``squash_actions``, ``log_std``, ``action_squash``, ``layout``), in the env's units.
+
+    HEPNSAC's actor draws ``u ~ N(mean(o), sigma^2 I)`` and acts ``v f(u)``, with ``f`` the radial
+    tanh onto the unit disc and ``v`` the action box's bound (SB3's scaled units). Here ``actor`` is
+    the Gaussian mean in the env's units, ``v * mean_net(o)``, and ``squash_actions`` the radial tanh
+    of radius ``v``: ``radial_tanh(v * mean, v) = v f(mean)``, the command of the policy's
+    deterministic ``predict``. ``log_std`` is the actor's clamped log standard deviation plus
+    ``log v``, so the Controller's ``radial_tanh(radial_atanh(action, v) + exp(log_std) z, v)``
+    draws ``v f(u)``: the policy's own distribution.
+
+    :param policy: the policy (its weights are used, not copied)
+    """
+
+    #: the squash of the deterministic action (the exports record it)
+    action_squash = "radial_tanh"
+
+    def __init__(self, policy: Any) -> None:
+        self.wrapped = policy
+        self.layout, self.action_space = policy.layout, policy.action_space
+        self.radius = float(policy.action_radius)
+        self.actor = _scaled_mean(policy.actor.mean_net, self.radius)
+
+    @property
+    def class_name(self) -> str:
+        """The policy's class name (what an export records as ``sb3_hepn.policy``)."""
+        return type(self.wrapped).__name__
+
+    @property
+    def device(self) -> Any:
+        return self.wrapped.device
+
+    @property
+    def training(self) -> bool:
+        return self.wrapped.training
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.wrapped.set_training_mode(mode)
+
+    def to(self, device: Any) -> SACActorView:
+        self.wrapped.to(device)
+        return self
+
+    @property
+    def log_std(self) -> Any:
+        """``(1,)`` the log standard deviation in the env's units (``clamped log_std + log v``)."""
+        import math
+
+        return self.wrapped.actor.clamped_log_std().detach() + math.log(self.radius)
+
+    def squash_actions(self, mean_actions: Any) -> Any:
+        """``radial_tanh(mean_actions, v)``: the deterministic command of the env-unit means."""
+        from sb3_hepn.policies.distributions import radial_tanh
+
+        return radial_tanh(mean_actions, self.radius)
+
+
+def _scaled_mean(mean_net: Any, radius: float) -> Any:
+    """A module ``rows -> radius * mean_net(rows)`` over the same ``mean_net`` (not a copy)."""
+    from torch import nn
+
+    class ScaledMean(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.mean_net = mean_net
+
+        def forward(self, rows: Any) -> Any:
+            return radius * self.mean_net(rows)
+
+    return ScaledMean()
 
 
 def torch_actor(policy) -> Callable[[np.ndarray], np.ndarray]:
@@ -184,7 +268,9 @@ def export_actor_onnx(
     The file is written atomically (:func:`trace_to_onnx`): a failed export leaves ``path`` as it was.
 
     :param model_or_policy: a :class:`~sb3_hepn.HEPNPPO` model or its
-        :class:`~sb3_hepn.policies.base.MAPPOPolicy` (HEPN or MLP)
+        :class:`~sb3_hepn.policies.base.MAPPOPolicy` (HEPN or MLP), or a :class:`~sb3_hepn.HEPNSAC`
+        model or its policy: its deterministic command ``radial_tanh(v * mean, v)``, with
+        ``action_squash="radial_tanh"`` and ``log_std`` in the env's units (:class:`SACActorView`)
     :param path: the ``.onnx`` file to write (parent folders are created)
     :param opset: ONNX opset version
     :param clip: clamp the output to the action space's bounds inside the graph. Default
@@ -325,8 +411,9 @@ def identity_meta(
 
         if method not in ALGOS:
             raise ValueError(f"method must be one of {tuple(ALGOS)}, got {method!r}")
-        if not isinstance(policy, ALGOS[method].policy_class):
-            raise ValueError(f"method: {method} trains a {ALGOS[method].policy}, not a {type(policy).__name__}")
+        exported = getattr(policy, "wrapped", policy)  # a SACActorView's policy
+        if not isinstance(exported, ALGOS[method].policy_class):
+            raise ValueError(f"method: {method} trains a {ALGOS[method].policy}, not a {type(exported).__name__}")
         meta["method"] = method
     return meta
 
@@ -394,7 +481,7 @@ def trace_to_onnx(
     props = {
         "format": str(META_FORMAT),  # first: a truncated file that keeps any entry keeps these two
         "sha256": _PLACEHOLDER.decode(),
-        "policy": type(policy).__name__,
+        "policy": getattr(policy, "class_name", type(policy).__name__),
         "actor_size": str(policy.layout.actor.size),
         "action_low": json.dumps(np.asarray(space.low, dtype=float).tolist()),
         "action_high": json.dumps(np.asarray(space.high, dtype=float).tolist()),
