@@ -27,10 +27,12 @@ from sb3_hepn.run.config import ConfigError, RunConfig, env_id, read_run_config,
 from sb3_hepn.run.run_files import (
     IDENTITY_MEMBER,
     MANIFEST,
+    REPLAY_ARRAYS,
     checkpoints,
     config_errors,
     read_identity,
     read_manifest,
+    replay_path,
     sha256,
 )
 
@@ -213,13 +215,28 @@ def with_env_kwargs(model: Any, run: dict[str, Any], env_kwargs: dict[str, Any],
 
 
 # ---------------------------------------------------------------------- model zips
-def _tensor_files(algorithm: type) -> list[str]:
-    """The ``<name>.pth`` members of a zip of ``algorithm`` (``_get_torch_save_params`` reads no attribute)."""
-    return [f"{name}.pth" for name in object.__new__(algorithm)._get_torch_save_params()[0]]
+def _tensor_files(algorithm: type) -> tuple[list[str], list[str]]:
+    """The ``<name>.pth`` members of a zip of ``algorithm``: those every zip of it holds, and those
+    only some do (SAC's ``ent_coef_optimizer``, saved with a learned entropy coefficient only).
+
+    ``_get_torch_save_params`` reads no attribute but SAC's ``ent_coef_optimizer``, set here both ways.
+    """
+    variants = []
+    for ent_coef_optimizer in (None, object()):
+        blank = object.__new__(algorithm)
+        blank.ent_coef_optimizer = ent_coef_optimizer
+        variants.append([f"{name}.pth" for name in blank._get_torch_save_params()[0]])
+    required = [name for name in variants[0] if name in variants[1]]
+    optional = sorted({*variants[0], *variants[1]} - set(required))
+    return required, optional
 
 
 def check_model_zip(
-    path: str | Path, tensor_files: Iterable[str], require_data: bool = True, max_member_bytes: int | None = None
+    path: str | Path,
+    tensor_files: Iterable[str],
+    require_data: bool = True,
+    max_member_bytes: int | None = None,
+    optional_files: Iterable[str] = (),
 ) -> None:
     """Check an SB3 model zip's structure without unpickling anything.
 
@@ -232,11 +249,12 @@ def check_model_zip(
     :param tensor_files: the ``.pth`` members it must hold
     :param require_data: it must hold ``data`` (the pickled attributes ``HEPNPPO.load`` needs)
     :param max_member_bytes: the most bytes a ``.pth`` member may declare
+    :param optional_files: ``.pth`` members it may hold (SAC's ``ent_coef_optimizer.pth``)
     :raises ConfigError: one line naming the file and the problem
     """
     path = Path(path)
     required = [*tensor_files, *(["data"] if require_data else [])]
-    allowed = {*required, *ZIP_EXTRAS}
+    allowed = {*required, *optional_files, *ZIP_EXTRAS}
     if not path.is_file():
         raise ConfigError(f"{path}: model not found")
     with config_errors(path, "not a readable zip file"), zipfile.ZipFile(path) as archive:
@@ -389,12 +407,14 @@ def set_parameters_safely(model: Any, zip_path: str | Path, device: str = "cpu")
     :raises ConfigError: one line naming the file and the problem
     """
     zip_path = Path(zip_path)
-    names = model._get_torch_save_params()[0]
+    names, variable_names = model._get_torch_save_params()
     limit = 4 * _tensor_bytes(model.policy) + (1 << 20)  # the policy, Adam's two moments, headers
-    check_model_zip(zip_path, [f"{name}.pth" for name in names], require_data=False, max_member_bytes=limit)
-    params = {}
+    # the tensors outside the state dicts (SAC's log_ent_coef), where the model has any
+    files = [f"{name}.pth" for name in names] + (["pytorch_variables.pth"] if variable_names else [])
+    check_model_zip(zip_path, files, require_data=False, max_member_bytes=limit)
+    params, variables = {}, {}
     with zipfile.ZipFile(zip_path) as archive, tempfile.TemporaryDirectory() as tmp:
-        for name in names:
+        for name in [*names, *(["pytorch_variables"] if variable_names else [])]:
             where = f"{zip_path}: {name}.pth"
             member = Path(tmp) / f"{name}.pth"
             member.write_bytes(archive.read(f"{name}.pth"))
@@ -403,6 +423,10 @@ def set_parameters_safely(model: Any, zip_path: str | Path, device: str = "cpu")
                 declared, records = _storage_bytes(loaded), _record_bytes(member)
             if declared != records:  # memory-mapped storages stop at the file's end: a larger one lied
                 raise ConfigError(f"{where}: its tensors declare {declared} bytes, its records hold {records}")
+            if name == "pytorch_variables":
+                _check_variables(loaded, model, variable_names, where)
+                variables = _in_memory(loaded)
+                continue
             target = recursive_getattr(model, name)
             if isinstance(target, th.optim.Optimizer):
                 _check_optimizer_state(loaded, target, where)
@@ -411,6 +435,19 @@ def set_parameters_safely(model: Any, zip_path: str | Path, device: str = "cpu")
             params[name] = _in_memory(loaded)
     with config_errors(zip_path, "cannot set the model's parameters"):
         model.set_parameters(params, exact_match=True, device=device)
+        for name, value in variables.items():  # in place, as SB3's load: the optimizers hold them
+            recursive_getattr(model, name).data.copy_(value.data)
+
+
+def _check_variables(loaded: Any, model: Any, names: list[str], where: str) -> None:
+    """The loaded ``pytorch_variables`` are exactly the model's (``names``), each a tensor of its shape and dtype."""
+    if not isinstance(loaded, dict) or sorted(loaded) != sorted(names):
+        got = sorted(map(str, loaded)) if isinstance(loaded, dict) else type(loaded).__name__
+        raise ConfigError(f"{where}: expected the tensors {sorted(names)}, got {got}")
+    for name in names:
+        want, got = recursive_getattr(model, name), loaded[name]
+        if not isinstance(got, th.Tensor) or got.shape != want.shape or got.dtype != want.dtype:
+            raise ConfigError(f"{where}: {name} is {_shape(got)}, the model's is {_shape(want)}")
 
 
 def _load_unchecked(path: Path, algorithm: type, **kwargs: Any) -> Any:
@@ -429,7 +466,8 @@ def load_trusted_zip(path: str | Path, algorithm: type, **kwargs: Any) -> Any:
     :return: the model
     """
     path = Path(path)
-    check_model_zip(path, _tensor_files(algorithm))
+    required, optional = _tensor_files(algorithm)
+    check_model_zip(path, required, optional_files=optional)
     return _load_unchecked(path, algorithm, **kwargs)
 
 
@@ -446,14 +484,16 @@ def resume_model(ckpt_dir: Path, config: RunConfig, seed: int, **kwargs: Any) ->
     :raises FileNotFoundError: no checkpoint, or none readable
     :raises ConfigError: the newest readable checkpoint is not one this run wrote
     """
-    algorithm = ALGOS[config.algo].algorithm
+    spec = ALGOS[config.algo]
+    algorithm = spec.algorithm
+    required, optional = _tensor_files(algorithm)
     found = checkpoints(ckpt_dir)
     if not found:
         raise FileNotFoundError(f"{ckpt_dir}: no checkpoint to resume from")
     manifest = read_manifest(ckpt_dir)
     for steps, path in found:
         try:
-            check_model_zip(path, _tensor_files(algorithm))
+            check_model_zip(path, required, optional_files=optional)
         except ConfigError as exc:
             print(f"resume: skipping {exc}")
             continue
@@ -464,9 +504,57 @@ def resume_model(ckpt_dir: Path, config: RunConfig, seed: int, **kwargs: Any) ->
                 "refusing to unpickle it: remove it to resume from an older checkpoint"
             )
         # fresh episodes after a resume, not a replay of the first ones
-        venv = make_vec_env(config.task, config.n_envs, config.env_kwargs, seed=seed + steps)
+        venv = make_vec_env(
+            config.task, config.n_envs, config.env_kwargs, seed=seed + steps, centralised_critic=spec.centralised_critic
+        )
         try:
-            return _load_unchecked(path, algorithm, env=venv, **kwargs)
+            model = _load_unchecked(path, algorithm, env=venv, **kwargs)
         except ConfigError as exc:
             print(f"resume: skipping {exc}")
+            continue
+        if spec.off_policy:  # the transitions the next updates sample from
+            restore_replay_buffer(model, path, manifest)
+        return model
     raise FileNotFoundError(f"{ckpt_dir}: no readable checkpoint to resume from ({len(found)} skipped)")
+
+
+def restore_replay_buffer(model: Any, checkpoint: Path, manifest: dict[str, str]) -> None:
+    """Fill an off-policy model's (empty) replay buffer with the one saved beside ``checkpoint``
+    (:func:`~sb3_hepn.run.run_files.save_replay_buffer`): numpy arrays only, never unpickled.
+
+    Without that file (removed, or an older checkpoint's, which a newer one replaces) the buffer
+    starts empty, with one printed line: the updates then sample the transitions collected since.
+
+    :param model: the model loaded from ``checkpoint``
+    :param checkpoint: the checkpoint zip
+    :param manifest: the checkpoint directory's manifest
+    :raises ConfigError: a buffer file this run did not write (its sha256 is not the manifest's),
+        or whose arrays are not the model's buffer's
+    """
+    buffer, path = model.replay_buffer, replay_path(checkpoint)
+    if not path.is_file():
+        print(f"resume: {checkpoint.name} has no saved replay buffer ({path.name}): it starts empty")
+        return
+    if manifest.get(path.name) != sha256(path):
+        raise ConfigError(
+            f"{path}: not a replay buffer this run wrote (its sha256 is not in {checkpoint.parent / MANIFEST}); "
+            "remove it to resume with an empty replay buffer"
+        )
+    with config_errors(path, "not a replay buffer of this run"), np.load(path, allow_pickle=False) as data:
+        if sorted(data.files) != sorted([*REPLAY_ARRAYS, "pos", "full"]):
+            raise ValueError(f"members {sorted(data.files)}")
+        pos, full = int(data["pos"]), bool(data["full"])
+        filled = buffer.buffer_size if full else pos
+        if not 0 <= pos < buffer.buffer_size:
+            raise ValueError(f"pos {pos} of a buffer of {buffer.buffer_size} steps")
+        arrays = {}
+        for name in REPLAY_ARRAYS:
+            want, got = getattr(buffer, name), data[name]
+            if got.shape != (filled, *want.shape[1:]) or got.dtype != want.dtype:
+                raise ValueError(
+                    f"{name} is {got.shape} {got.dtype}, the model's {(filled, *want.shape[1:])} {want.dtype}"
+                )
+            arrays[name] = got
+    for name, values in arrays.items():
+        getattr(buffer, name)[:filled] = values
+    buffer.pos, buffer.full = pos, full

@@ -2,7 +2,9 @@
 
 - ``config.yml``: the resolved config (task, algo, seed, env_kwargs and the config section);
 - ``checkpoints/ckpt_<agent_steps>.zip``: checkpoints at update boundaries, and
-  ``checkpoints/manifest.json``: the sha256 of every checkpoint this run wrote;
+  ``checkpoints/manifest.json``: the sha256 of every checkpoint this run wrote; an off-policy run
+  (HEPNSAC) also keeps the replay buffer of its newest checkpoint, ``ckpt_<agent_steps>.replay.npz``
+  (numpy arrays, no pickle), so that a resumed run samples the transitions it had collected;
 - ``.lock``: locked (``fcntl.flock``) by the training that uses the directory, holding its pid.
 
 Every model zip a run writes records what it is in its member ``sb3_hepn.json`` (task, method,
@@ -26,12 +28,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from sb3_hepn.common.files import TMP_PREFIX, atomic_write, write_text
 from sb3_hepn.run.config import ConfigError, RunConfig, read_yaml
 
 CHECKPOINT_PATTERN = re.compile(r"ckpt_(\d+)\.zip$")
+#: the replay buffer saved beside an off-policy checkpoint ``ckpt_<steps>.zip``: ``ckpt_<steps>.replay.npz``
+REPLAY_SUFFIX = ".replay.npz"
+REPLAY_PATTERN = re.compile(r"ckpt_(\d+)\.replay\.npz$")
+#: the arrays of SB3's ``ReplayBuffer`` a saved buffer holds (their filled steps), with ``pos`` and ``full``
+REPLAY_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 #: the checkpoints' sha256 digests, in the checkpoint directory
 MANIFEST = "manifest.json"
 #: the lock file of a run directory
@@ -355,12 +363,28 @@ def read_identity(path: Path) -> dict[str, Any] | None:
     return identity
 
 
+def replay_path(checkpoint: Path) -> Path:
+    """The replay buffer saved beside the checkpoint ``ckpt_<steps>.zip``: ``ckpt_<steps>.replay.npz``."""
+    return checkpoint.with_name(checkpoint.stem + REPLAY_SUFFIX)
+
+
+def save_replay_buffer(buffer: Any, path: Path) -> None:
+    """Write the filled steps of SB3's ``ReplayBuffer`` (:data:`REPLAY_ARRAYS`), ``pos`` and ``full``
+    to ``path`` as an uncompressed ``.npz`` (plain arrays: read back without unpickling)."""
+    filled = buffer.buffer_size if buffer.full else buffer.pos
+    arrays = {name: getattr(buffer, name)[:filled] for name in REPLAY_ARRAYS}
+    with path.open("wb") as file:
+        np.savez(file, pos=np.int64(buffer.pos), full=np.bool_(buffer.full), **arrays)
+
+
 def save_checkpoint(model: Any, directory: Path, identity: dict[str, Any] | None = None) -> Path:
     """Save ``directory/ckpt_<num_timesteps>.zip`` atomically and record its sha256 in the manifest.
 
     The manifest is written before the checkpoint takes its name, so every checkpoint under its
     real name is in it. A checkpoint of the same step counter in the manifest is this same update
-    boundary, and is kept.
+    boundary, and is kept. An off-policy model's replay buffer is saved first, beside it
+    (:func:`replay_path`, in the manifest too), and the older checkpoints' buffers are removed
+    once the checkpoint has its name: only the newest checkpoint keeps its buffer.
 
     :param model: the model, at an update boundary
     :param directory: the checkpoint directory (created if missing)
@@ -373,10 +397,35 @@ def save_checkpoint(model: Any, directory: Path, identity: dict[str, Any] | None
     if path.is_file() and manifest.get(path.name) == sha256(path):
         return path
 
-    def record(tmp: Path) -> None:
-        write_text(directory / MANIFEST, json.dumps({**manifest, path.name: sha256(tmp)}, indent=1, sort_keys=True))
+    def record(name: str) -> Any:
+        def write(tmp: Path) -> None:
+            manifest[name] = sha256(tmp)
+            write_text(directory / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
 
-    return atomic_write(path, lambda tmp: save_model(model, tmp, identity), before_rename=record)
+        return write
+
+    buffer = getattr(model, "replay_buffer", None)
+    if buffer is not None:
+        replay = replay_path(path)
+        atomic_write(replay, lambda tmp: save_replay_buffer(buffer, tmp), before_rename=record(replay.name))
+    atomic_write(path, lambda tmp: save_model(model, tmp, identity), before_rename=record(path.name))
+    if buffer is not None:
+        _remove_older_replay_buffers(directory, model.num_timesteps, manifest)
+    return path
+
+
+def _remove_older_replay_buffers(directory: Path, steps: int, manifest: dict[str, str]) -> None:
+    """Delete the replay buffers of checkpoints older than ``steps`` (and their manifest entries)."""
+    older = [
+        p
+        for p in directory.glob(f"ckpt_*{REPLAY_SUFFIX}")
+        if (m := REPLAY_PATTERN.search(p.name)) and int(m.group(1)) < steps
+    ]
+    for old in older:
+        old.unlink(missing_ok=True)
+        manifest.pop(old.name, None)
+    if older:
+        write_text(directory / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
 
 
 def checkpoints(directory: Path) -> list[tuple[int, Path]]:

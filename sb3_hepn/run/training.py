@@ -152,8 +152,9 @@ class StopRequest:
 
 
 class PeriodicCheckpoint(BaseCallback):
-    """Save ``checkpoints/ckpt_<agent_steps>.zip`` at update boundaries (the start of a rollout):
-    every ``every`` agent-steps, and when ``stop`` was signalled (then raise :class:`TrainingInterrupted`).
+    """Save ``checkpoints/ckpt_<agent_steps>.zip`` at update boundaries (the start of a rollout;
+    off-policy, of each ``train_freq`` collection, after the updates of the last one): every
+    ``every`` agent-steps, and when ``stop`` was signalled (then raise :class:`TrainingInterrupted`).
 
     At a boundary the model, its optimizers and its step counter are consistent, so a run resumed
     from any checkpoint performs exactly the updates of an uninterrupted one.
@@ -250,7 +251,8 @@ def train(
     training at the next update boundary, saves a checkpoint there and raises
     :class:`TrainingInterrupted` (a ``KeyboardInterrupt``); a second signal stops at once without
     one. ``resume=True`` continues from the newest readable checkpoint this run wrote (weights,
-    optimizers, ValueNorm, step counter and schedules), drops the ``returns.csv`` rows after it,
+    optimizers, ValueNorm, step counter and schedules; an off-policy run's entropy coefficient and
+    replay buffer too), drops the ``returns.csv`` rows after it,
     and accepts a config that differs from the run's in ``n_timesteps`` only; a run that stopped
     before its first checkpoint starts again from step 0. Every model zip records what it is
     (:func:`~sb3_hepn.run.run_files.model_identity`).
