@@ -200,7 +200,7 @@ SAC_FIELDS: dict[str, Field] = {
     "learning_rate": Field("schedule", 0.0, 1.0, open_low=True),
     "buffer_size": Field("count", 1, 1e9),  # rows (agent transitions); the memory is checked too
     "learning_starts": Field("count", 0, 1e12),  # rows collected before the first update
-    "batch_size": Field("int", 1, 1_000_000),  # teams per gradient step (batch_size x N rows)
+    "batch_size": Field("int", 1, 65_536),  # teams per gradient step (batch_size x N rows)
     "tau": Field("float", 0.0, 1.0, open_low=True),
     "gamma": Field("float", 0.0, 1.0, open_low=True),
     "train_freq": Field("int", 1, 1_000_000),  # VecEnv steps between updates
