@@ -102,7 +102,9 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
                             seed=int(seed),
                             steps=int(steps),
                             n_agents=int(n),
-                            visual_range=float(settings.get("visual_range", 1.0)),
+                            visual_range=None
+                            if settings.get("visual_range", 1.0) is None
+                            else float(settings.get("visual_range", 1.0)),
                             half_plane=bool(settings.get("half_plane", False)),
                             transfer_agents=int(settings.get("transfer_factor", 2)) * int(n),
                             eval_episodes=int(settings.get("eval_episodes", 10)),

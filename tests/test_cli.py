@@ -358,7 +358,7 @@ def test_cli_subprocess_has_no_traceback(tmp_path):
 def test_shipped_configs_are_valid():
     from envs import REGISTRY
     from sb3_hepn.run.algos import ALGOS
-    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.config import ConfigError, default_config, load_config
     from sb3_hepn.run.models import build_model
 
     guided, off_policy = [], []
@@ -375,6 +375,11 @@ def test_shipped_configs_are_valid():
                 layout = model.env.layout
                 assert layout.critic is None and model.observation_space.shape == (layout.actor.size,)
                 assert (model.n_steps, model.batch_size, model.n_epochs, model.learning_rate) == (200, 400, 10, 3e-4)
+                # the presets describe HEPNPPO's trainer: reward_only leaves SB3's PPO as it is, table1 is refused
+                plain = load_config(default_config(task), task, algo, preset="reward_only")
+                assert plain.to_yaml_dict() == config.to_yaml_dict()
+                with pytest.raises(ConfigError, match="--preset table1: .*sb3-ppo trains with PPO"):
+                    load_config(default_config(task), task, algo, preset="table1")
                 continue
             if model.expert is not None:  # an expert-guided section: its own recipe; reward_only undoes it
                 assert model.imitation_coef(1.0) > 0 and model.expert.n_agents == config.env_kwargs["n_agents"]
@@ -413,7 +418,7 @@ def _check_shipped_sac(task, algo, config, model) -> None:
         assert model.policy.net_arch == [256, 256]
     # learning starts within the first tenth of the budget, and the buffer holds all of it
     assert model.learning_starts <= config.n_timesteps / 10 and model.buffer_size >= config.n_timesteps
-    with pytest.raises(ConfigError, match=f"--preset table1: .*{algo} is off-policy"):
+    with pytest.raises(ConfigError, match=f"--preset table1: .*{algo} trains with HEPNSAC"):
         load_config(default_config(task), task, algo, preset="table1")
     plain = load_config(default_config(task), task, algo, preset="reward_only")
     assert plain.to_yaml_dict() == config.to_yaml_dict()  # nothing to undo: it learns from the reward alone

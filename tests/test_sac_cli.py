@@ -308,7 +308,7 @@ def test_bad_sac_values_are_refused_in_one_line_naming_the_key(tmp_path, capsys)
             capsys.readouterr()
         else:
             message = _one_line_refusal(capsys, args, runs)
-            assert message.startswith("--preset table1: ") and "mlp-sac is off-policy" in message
+            assert message.startswith("--preset table1: ") and "mlp-sac trains with HEPNSAC" in message
 
 
 class _Payload:

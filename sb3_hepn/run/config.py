@@ -119,11 +119,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy_kwargs": {"log_std_init": -0.5},
     },
 }
-#: what each preset is to the off-policy methods (HEPNSAC's), whose trainer none of them
-#: describes: ``None``, it changes nothing for them (``reward_only``: they have no expert
-#: guidance to undo, and keep their own trainer's settings); else why it is refused for them
-OFF_POLICY_PRESETS: dict[str, str | None] = {
-    "table1": "the supplement's Table 1 is the on-policy trainer's (HEPNPPO's) settings",
+#: what each preset is to the methods not trained by HEPNPPO (HEPNSAC's, SB3's own PPO), whose
+#: trainer none of them describes: ``None``, it changes nothing for them (``reward_only``: they
+#: have no expert guidance to undo, and keep their own trainer's settings); else why it is refused
+OTHER_TRAINER_PRESETS: dict[str, str | None] = {
+    "table1": "the supplement's Table 1 is HEPNPPO's settings",
     "reward_only": None,
 }
 #: the key of an env id's shared settings
@@ -431,8 +431,8 @@ def load_config(
         validated like the file's; their messages name the option (:data:`HYPERPARAMS_OPTION`, and
         :data:`ENV_KWARGS_OPTION` for the keys of ``env_kwargs``), not the file
     :param preset: a name of :data:`PRESETS`, whose settings win over the file's (``table1``: the
-        supplement's Table 1 for the trainer); for an off-policy method, what
-        :data:`OFF_POLICY_PRESETS` says (``reward_only`` changes nothing, ``table1`` is refused)
+        supplement's Table 1 for the trainer); for a method not trained by HEPNPPO, what
+        :data:`OTHER_TRAINER_PRESETS` says (``reward_only`` changes nothing, ``table1`` is refused)
     """
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r} (expected one of {', '.join(PRESETS)})")
@@ -466,12 +466,15 @@ def load_config(
     takes = set(_parameters(spec.algorithm.__init__)) | set(ZOO_KEYS)
     trainer_keys = {key for other in ALGOS.values() for key in other.algo_fields}
     shared = {k: v for k, v in shared.items() if k in takes or k not in trainer_keys}
-    if preset is not None and spec.off_policy and OFF_POLICY_PRESETS[preset] is not None:
+    from sb3_hepn.ppo import HEPNPPO
+
+    hepn_ppo = issubclass(spec.algorithm, HEPNPPO)  # the trainer the presets describe
+    if preset is not None and not hepn_ppo and OTHER_TRAINER_PRESETS[preset] is not None:
         raise ConfigError(
-            f"--preset {preset}: {OFF_POLICY_PRESETS[preset]}; {algo} is off-policy "
-            f"({spec.algorithm.__name__}): drop --preset"
+            f"--preset {preset}: {OTHER_TRAINER_PRESETS[preset]}; {algo} trains with "
+            f"{spec.algorithm.__name__}: drop --preset"
         )
-    chosen = {} if spec.off_policy else PRESETS.get(preset or "", {})
+    chosen = PRESETS.get(preset or "", {}) if hepn_ppo else {}
     settings = {k: v for k, v in chosen.items() if k not in spec.fixed and k in takes}
     merged = merge_section(merge_section(shared, section), settings)
     merged = merge_section(merged, overrides or {})
