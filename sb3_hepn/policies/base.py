@@ -70,6 +70,23 @@ def merge_losses(*parts: AuxiliaryLosses) -> AuxiliaryLosses:
     return merged
 
 
+def subclass_arguments(policy: nn.Module, base: type, data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` plus the constructor arguments of ``policy``'s classes below ``base``, which each
+    subclass stores as attributes of the same name (what ``_get_constructor_parameters`` saves).
+
+    :param policy: the policy
+    :param base: the class whose own arguments ``data`` already holds
+    :param data: the arguments so far (not overwritten)
+    """
+    for cls in type(policy).__mro__:
+        if cls is base or not issubclass(cls, base) or "__init__" not in vars(cls):
+            continue
+        for name, p in inspect.signature(cls.__init__).parameters.items():
+            if p.kind is p.POSITIONAL_OR_KEYWORD and name not in data and name != "self":
+                data[name] = getattr(policy, name)
+    return data
+
+
 class MAPPOPolicy(ActorCriticPolicy):
     """Base policy for MAPPO: a decentralised actor, a centralised critic, nothing shared.
 
@@ -314,14 +331,7 @@ class MAPPOPolicy(ActorCriticPolicy):
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
         )
-        # the subclasses' own arguments, stored as attributes of the same name
-        for cls in type(self).__mro__:
-            if cls is MAPPOPolicy or not issubclass(cls, MAPPOPolicy) or "__init__" not in vars(cls):
-                continue
-            for name, p in inspect.signature(cls.__init__).parameters.items():
-                if p.kind is p.POSITIONAL_OR_KEYWORD and name not in data and name != "self":
-                    data[name] = getattr(self, name)
-        return data
+        return subclass_arguments(self, MAPPOPolicy, data)
 
     # ------------------------------------------------------------------ value normalisation
     def normalize_values(self, values: th.Tensor) -> th.Tensor:

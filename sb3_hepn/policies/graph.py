@@ -37,6 +37,34 @@ def _check_positive_ints(**values: Any) -> None:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+#: HEPN's arguments that a HEPN policy stores as attributes of the same name
+HEPN_ARGUMENTS = (
+    "hidden_dim",
+    "n_layers",
+    "n_high_layers",
+    "n_clusters",
+    "pooling",
+    "sigma",
+    "beta",
+    "coord_hidden_dim",
+    "message_dim",
+    "partition",
+    "partition_k",
+    "assignment_temperature",
+    "readout",
+)
+
+
+def hepn_arguments(policy: Any, n_channels: int) -> dict[str, Any]:
+    """The arguments of :class:`~sb3_hepn.nn.hepn.HEPN` after ``node_in_dim`` and ``out``, from a
+    policy that stores HEPN's settings as attributes (:class:`HEPNPolicy`, the SAC one).
+
+    :param policy: the policy
+    :param n_channels: C, vector channels per node (2: position, velocity; 3 with an action)
+    """
+    return dict({name: getattr(policy, name) for name in HEPN_ARGUMENTS}, n_channels=n_channels)
+
+
 class GraphPolicy(MAPPOPolicy):
     """Base of the graph policies: the arguments they share and the actor/critic assembly.
 
@@ -209,26 +237,7 @@ class HEPNPolicy(GraphPolicy):
             return {name: float(value) for name, value in self.actor.partition_diagnostics(part, seed).items()}
 
     def _head(self, layout: GraphLayout, out: str, team: bool = False) -> HEPNHead:
-        return HEPNHead(
-            layout,
-            out,
-            self.use_sin,
-            team,
-            hidden_dim=self.hidden_dim,
-            n_channels=2,
-            n_layers=self.n_layers,
-            n_high_layers=self.n_high_layers,
-            n_clusters=self.n_clusters,
-            pooling=self.pooling,
-            sigma=self.sigma,
-            beta=self.beta,
-            coord_hidden_dim=self.coord_hidden_dim,
-            message_dim=self.message_dim,
-            partition=self.partition,
-            partition_k=self.partition_k,
-            assignment_temperature=self.assignment_temperature,
-            readout=self.readout,
-        )
+        return HEPNHead(layout, out, self.use_sin, team, **hepn_arguments(self, n_channels=2))
 
 
 class EGNNPolicy(GraphPolicy):

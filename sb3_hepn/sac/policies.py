@@ -18,7 +18,6 @@ distribution holds in both units; log-probabilities differ by the constant ``n l
 
 from __future__ import annotations
 
-import inspect
 from typing import Any, ClassVar
 
 import numpy as np
@@ -35,8 +34,9 @@ from envs.layout import ObservationLayout
 from sb3_hepn.nn.heads import EGNNHead, HEPNHead
 from sb3_hepn.nn.hepn import READOUTS
 from sb3_hepn.nn.hierarchy import check_partition_arguments
-from sb3_hepn.policies.base import AuxiliaryLosses, outputs_and_losses
+from sb3_hepn.policies.base import AuxiliaryLosses, outputs_and_losses, subclass_arguments
 from sb3_hepn.policies.distributions import RadialSquashedGaussian
+from sb3_hepn.policies.graph import hepn_arguments
 from sb3_hepn.policies.team_critic import team_size_of
 from sb3_hepn.sac.critics import Q_FORMS, ActionEGNNHead, ActionGraphQ, ActionHEPNHead, MlpQ, NormQ, TwinQCritic
 
@@ -270,14 +270,7 @@ class TeamSACPolicy(BasePolicy):
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
         )
-        # the subclasses' own arguments, stored as attributes of the same name
-        for cls in type(self).__mro__:
-            if cls is TeamSACPolicy or not issubclass(cls, TeamSACPolicy) or "__init__" not in vars(cls):
-                continue
-            for name, p in inspect.signature(cls.__init__).parameters.items():
-                if p.kind is p.POSITIONAL_OR_KEYWORD and name not in data and name != "self":
-                    data[name] = getattr(self, name)
-        return data
+        return subclass_arguments(self, TeamSACPolicy, data)
 
     # ------------------------------------------------------------------ SB3 entry points
     @property
@@ -432,22 +425,7 @@ class HEPNSACPolicy(TeamSACPolicy):
 
     def _hepn_kwargs(self, n_channels: int) -> dict[str, Any]:
         """The arguments of :class:`~sb3_hepn.nn.hepn.HEPN` after ``node_in_dim`` and ``out``."""
-        return dict(
-            hidden_dim=self.hidden_dim,
-            n_channels=n_channels,
-            n_layers=self.n_layers,
-            n_high_layers=self.n_high_layers,
-            n_clusters=self.n_clusters,
-            pooling=self.pooling,
-            sigma=self.sigma,
-            beta=self.beta,
-            coord_hidden_dim=self.coord_hidden_dim,
-            message_dim=self.message_dim,
-            partition=self.partition,
-            partition_k=self.partition_k,
-            assignment_temperature=self.assignment_temperature,
-            readout=self.readout,
-        )
+        return hepn_arguments(self, n_channels)
 
     def _egnn_args(self) -> tuple[int, int, int | None, int | None]:
         return self.hidden_dim, self.n_layers, self.message_dim, self.coord_hidden_dim
