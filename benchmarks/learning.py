@@ -148,7 +148,10 @@ def code_version() -> str:
 def shrink(config) -> None:
     """The smoke setting: tiny networks and rollouts, so that a cell takes seconds (CI)."""
     config.n_envs = 2
-    config.algo_kwargs.update(n_steps=32, n_epochs=1)
+    if ALGOS[config.algo].off_policy:
+        config.algo_kwargs.update(learning_starts=64, buffer_size=2048, batch_size=4)
+    else:
+        config.algo_kwargs.update(n_steps=32, n_epochs=1)
     config.env_kwargs["max_cycles"] = 32
     if ALGOS[config.algo].is_graph:
         config.policy_kwargs.update(hidden_dim=8, message_dim=4)

@@ -179,3 +179,26 @@ def test_a_guided_grid_teaches_every_method_and_keeps_each_ones_partition_loss(t
     capsys.readouterr()
     learning.run_grid(cells, tmp_path, backend="local", workers=1, retries=0)
     assert "2 cells done, 0 to run" in capsys.readouterr().out
+
+
+def test_the_other_trainers_and_an_outside_task_run_in_the_grid(tmp_path):
+    """SB3's own PPO, HEPNSAC and MPE2's simple_spread go through the same cells and report, and
+    the shipped grid specs of them expand."""
+    import yaml
+
+    cells = _cells(["sb3-ppo", "hepn-sac"]) + [
+        dict(c, visual_range=None, half_plane=False) for c in _cells(["egnn"], tasks=("mpe2_simple_spread",))
+    ]
+    learning.run_grid(cells, tmp_path, backend="local", workers=1, retries=0)
+    for cell in cells:
+        stored = json.loads((tmp_path / "cells" / f"{learning.cell_name(cell)}.json").read_text())
+        score = stored["in_dist"]["normalised_score"]
+        assert np.isfinite(score) and stored["episodes"], cell["method"]
+        assert ("transfer" in stored) == (cell["method"] != "sb3-ppo")  # the graph methods play 2N
+    sac = json.loads((tmp_path / "cells" / "pursuit__N3__hepn-sac__seed0.json").read_text())
+    assert sac["config"]["pursuit_v0"]["hepn-sac"]["buffer_size"] == 2048  # the smoke setting for SAC
+    text = learning.report(cells, tmp_path, "tiny")
+    assert "| sb3-ppo |" in text and "| hepn-sac |" in text and "## mpe2_simple_spread, N = 3" in text
+    for name, task in (("grid_mpe2.yml", "mpe2_simple_spread"), ("grid_sac.yml", "pursuit")):
+        shipped = learning.grid_cells(yaml.safe_load((learning.ROOT / "benchmarks" / name).read_text()))
+        assert shipped and any(c["task"] == task for c in shipped)
