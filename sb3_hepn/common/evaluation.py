@@ -62,6 +62,9 @@ def evaluate(
     kwargs["render_mode"] = "rgb_array" if gif else None
     env = CentralisedCriticWrapper(make_parallel_env(task, **kwargs))
     base = env.env  # the task: a swarm env, or an outside env's DeclaredEnv (its metrics and colours)
+    # a model of local rows alone (SB3's own PPO) is given the actor part of each row
+    space = getattr(model, "observation_space", None)
+    local_only = space is not None and space.shape == (env.layout.actor.size,)
     returns, lengths, per_episode, frames = [], [], [], []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
@@ -76,7 +79,7 @@ def evaluate(
                     base.agent_colours = CLUSTER_COLOURS[labels % len(CLUSTER_COLOURS)]
                 frame = annotate_frame(env.render(), len(records), total, ("agent", *base.entity_types))
                 frames.append(gif_frame(frame))
-            if model.observation_space.shape[0] == env.layout.actor.size:  # a local-only model (no critic part)
+            if local_only:
                 rows = rows[:, : env.layout.actor.size]
             actions, _ = model.predict(rows, deterministic=deterministic)
             obs, rewards, terms, truncs, _ = env.step(dict(zip(agents, actions)))
