@@ -121,7 +121,22 @@ def _fill_geometry(slots: np.ndarray, f: dict[str, slice], rel: np.ndarray, vel:
     slots[..., f["sin"].start] = sin * on
 
 
-class DeclaredEnv(BaseParallelWrapper):
+class ForwardsAgents:
+    """A PettingZoo wrapper's ``agents``, read and written through to the env it wraps (a value set
+    on the wrapper itself would hide the env's)."""
+
+    env: Any
+
+    @property
+    def agents(self) -> list[str]:
+        return self.env.agents
+
+    @agents.setter
+    def agents(self, value: list[str]) -> None:
+        self.env.agents = value
+
+
+class DeclaredEnv(ForwardsAgents, BaseParallelWrapper):
     """A ``ParallelEnv`` read through a :class:`~envs.layout.DeclaredLayout`: rows in the
     :class:`~envs.layout.GraphLayout` format, actions through an adapter (see the module docstring).
 
@@ -172,14 +187,6 @@ class DeclaredEnv(BaseParallelWrapper):
         self._headings = np.zeros((self.n_agents, 2))
         self._raw = np.zeros((self.n_agents, layout.obs_dim))
         self.observation_rows = np.zeros((self.n_agents, self.observation_layout.size), dtype=np.float32)
-
-    @property
-    def agents(self) -> list[str]:
-        return self.env.agents
-
-    @agents.setter
-    def agents(self, value: list[str]) -> None:
-        self.env.agents = value
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Box:

@@ -8,10 +8,11 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from envs.declared import ForwardsAgents
 from envs.layout import ObservationLayout
 
 
-class CentralisedCriticWrapper(BaseParallelWrapper):
+class CentralisedCriticWrapper(ForwardsAgents, BaseParallelWrapper):
     """Append the agent-specific global state to each agent's local observation.
 
     Agent ``i`` observes ``[local_i | global_i]``, where ``global_i`` lists every agent and
@@ -44,14 +45,6 @@ class CentralisedCriticWrapper(BaseParallelWrapper):
         self.possible_agents = env.possible_agents
         self._local_space: spaces.Space | None = None
         self._space: spaces.Box | None = None
-
-    @property
-    def agents(self) -> list[str]:
-        return self.env.agents
-
-    @agents.setter
-    def agents(self, value: list[str]) -> None:
-        self.env.agents = value
 
     def observation_space(self, agent: str) -> spaces.Space:
         """The box of ``[local | global]`` rows (the same object for every agent)."""
