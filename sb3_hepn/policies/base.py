@@ -70,6 +70,15 @@ def merge_losses(*parts: AuxiliaryLosses) -> AuxiliaryLosses:
     return merged
 
 
+def local_rows(observation: Any, size: int) -> np.ndarray:
+    """``observation`` as float32 local rows of ``size`` columns, ``(N, size)`` or ``(size,)``
+    (what ``predict_local`` takes), or a one-line ``ValueError``."""
+    rows = np.asarray(observation, dtype=np.float32)
+    if rows.shape[-1:] != (size,) or rows.ndim not in (1, 2):
+        raise ValueError(f"observation: expected local rows of shape (N, {size}) or ({size},), got {rows.shape}")
+    return rows
+
+
 def subclass_arguments(policy: nn.Module, base: type, data: dict[str, Any]) -> dict[str, Any]:
     """``data`` plus the constructor arguments of ``policy``'s classes below ``base``, which each
     subclass stores as attributes of the same name (what ``_get_constructor_parameters`` saves).
@@ -532,10 +541,8 @@ class MAPPOPolicy(ActorCriticPolicy):
             agents = list(observation)
             actions = self.predict_local(np.stack([observation[a] for a in agents]), deterministic)
             return dict(zip(agents, actions))
-        rows = np.asarray(observation, dtype=np.float32)
+        rows = local_rows(observation, self.layout.actor.size)
         size = self.layout.actor.size
-        if rows.shape[-1:] != (size,) or rows.ndim not in (1, 2):
-            raise ValueError(f"observation: expected local rows of shape (N, {size}) or ({size},), got {rows.shape}")
         self.set_training_mode(False)
         with th.no_grad():
             mean = self.actor(th.as_tensor(rows.reshape(-1, size), device=self.device))

@@ -34,7 +34,7 @@ from envs.layout import ObservationLayout
 from sb3_hepn.nn.heads import EGNNHead, HEPNHead
 from sb3_hepn.nn.hepn import READOUTS
 from sb3_hepn.nn.hierarchy import check_partition_arguments
-from sb3_hepn.policies.base import AuxiliaryLosses, outputs_and_losses, subclass_arguments
+from sb3_hepn.policies.base import AuxiliaryLosses, local_rows, outputs_and_losses, subclass_arguments
 from sb3_hepn.policies.distributions import RadialSquashedGaussian
 from sb3_hepn.policies.graph import hepn_arguments
 from sb3_hepn.policies.team_critic import team_size_of
@@ -304,10 +304,8 @@ class TeamSACPolicy(BasePolicy):
             agents = list(observation)
             actions = self.predict_local(np.stack([observation[a] for a in agents]), deterministic)
             return dict(zip(agents, actions))
-        rows = np.asarray(observation, dtype=np.float32)
+        rows = local_rows(observation, self.layout.actor.size)
         size = self.layout.actor.size
-        if rows.shape[-1:] != (size,) or rows.ndim not in (1, 2):
-            raise ValueError(f"observation: expected local rows of shape (N, {size}) or ({size},), got {rows.shape}")
         self.set_training_mode(False)
         with th.no_grad():
             local = th.as_tensor(rows.reshape(-1, size), device=self.device)
