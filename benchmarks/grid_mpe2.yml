@@ -14,5 +14,5 @@ defaults:
 tasks:
   mpe2_simple_spread:
     n_agents: [3, 6]
-    steps: {3: 300000, 6: 600000}
+    steps: {3: 150000, 6: 300000}   # agent-steps: 50,000 env steps, 2,000 episodes of 25, at either size
     visual_range: null      # MPE's default: every agent sees every body
