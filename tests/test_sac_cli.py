@@ -26,6 +26,7 @@ import yaml
 from torch.optim.optimizer import register_optimizer_step_pre_hook
 
 from sb3_hepn import make_vec_env
+from sb3_hepn.deploy import Controller
 from sb3_hepn.run.cli import main
 from sb3_hepn.run.config import MAX_MESSAGE_CHARS, ConfigError, RunConfig, validate_section
 from sb3_hepn.run.models import build_model, load_model, with_policy_of
@@ -161,6 +162,17 @@ def test_train_eval_safe_eval_export_and_the_onnx_commands(tmp_path, capsys) -> 
     expected, _ = trusted.predict(rows, deterministic=True)
     np.testing.assert_allclose(commands, expected, rtol=0, atol=1e-5)
     assert np.std(expected) > 1e-3  # not a comparison of zeros
+
+    # the robot-side Controller loads the SAC run (unpickled or rebuilt from config.yml), and its
+    # commands are those of the exported actor
+    plain, rebuilt = Controller.from_model(model_path), Controller.from_model(model_path, safe=True)
+    from_onnx = Controller.from_onnx(onnx_path)
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        state = {"agent_positions": rng.uniform(-2, 2, (3, 2)), "agent_velocities": rng.uniform(-1, 1, (3, 2))}
+        command = plain.act(**state)
+        np.testing.assert_array_equal(command, rebuilt.act(**state))
+        np.testing.assert_allclose(command, from_onnx.act(**state), rtol=0, atol=1e-5)
 
 
 # ---------------------------------------------------------------------- resume

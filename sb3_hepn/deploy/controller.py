@@ -236,7 +236,7 @@ class Controller:
         safe: bool = False,
         **kwargs: Any,
     ) -> Controller:
-        """Load a saved :class:`~sb3_hepn.HEPNPPO` zip and build the task env.
+        """Load a saved :class:`~sb3_hepn.HEPNPPO` or :class:`~sb3_hepn.HEPNSAC` zip and build the task env.
 
         ``task`` and ``env_kwargs`` default to those in ``config.yml`` next to the zip (as the
         CLI writes it: ``task`` and ``env_kwargs`` at the top level); arguments given here win.
@@ -247,16 +247,16 @@ class Controller:
         :param device: torch device of the policy
         :param safe: never unpickle the zip: rebuild the model from the run's ``config.yml`` (as
             the CLI writes it) with trusted code and read its tensors only, as ``eval --safe``
-            does (:func:`sb3_hepn.run.models.load_model`). Otherwise ``HEPNPPO.load``, which
-            unpickles the zip (only for files you trust)
+            does (:func:`sb3_hepn.run.models.load_model`). Otherwise the ``load`` of the zip's
+            algorithm (the method of ``config.yml``, else the one the zip records, else
+            ``HEPNPPO``), which unpickles the zip (only for files you trust)
         :param kwargs: the remaining arguments of :class:`Controller`
         :raises ConfigError: (a ``ValueError``) a malformed zip or run config, in one line
         :raises ValueError: a ``task`` other than the one of ``config.yml``, or an env whose
             observation layout is not the policy's
         """
-        from sb3_hepn.ppo import HEPNPPO
         from sb3_hepn.run.config import read_run_config
-        from sb3_hepn.run.models import load_model, load_trusted_zip
+        from sb3_hepn.run.models import algorithm_of, load_model, load_trusted_zip
 
         path = Path(path)
         zip_path = path if path.suffix == ".zip" or not path.with_suffix(".zip").exists() else path.with_suffix(".zip")
@@ -275,7 +275,7 @@ class Controller:
         elif env_kwargs is None and config is not None:
             env_kwargs = config["env_kwargs"]
         if not safe:
-            model = load_trusted_zip(zip_path, HEPNPPO, device=device)
+            model = load_trusted_zip(zip_path, algorithm_of(zip_path, config), device=device)
         policy, env = as_policy(model), cls._make_env(task, env_kwargs)
         if policy.layout.actor != env.observation_layout:
             raise ValueError(

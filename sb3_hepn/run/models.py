@@ -456,6 +456,22 @@ def _load_unchecked(path: Path, algorithm: type, **kwargs: Any) -> Any:
         return algorithm.load(path, **kwargs)
 
 
+def algorithm_of(model_path: Path, run: dict[str, Any] | None) -> type:
+    """The algorithm class that loads a model zip: that of the run config's method if there is a
+    run config, else that of the method the zip records (:func:`read_identity`), else ``HEPNPPO``
+    (a zip of ``model.save`` without a run).
+
+    :raises ConfigError: a method that is not one of ``ALGOS``, in one line naming the file
+    """
+    where, algo = (model_path.parent / "config.yml", run.get("algo")) if run is not None else (model_path, None)
+    if algo is None:
+        identity = read_identity(model_path)
+        where, algo = model_path, identity.get("algo") if identity is not None else "hepn"
+    if algo not in ALGOS:
+        raise ConfigError(f"{where}: unknown algo {algo!r}")
+    return ALGOS[algo].algorithm
+
+
 def load_trusted_zip(path: str | Path, algorithm: type, **kwargs: Any) -> Any:
     """``algorithm.load(path, **kwargs)`` (which unpickles the zip's ``data``: trusted files only)
     after :func:`check_model_zip`, with every failure as one :class:`ConfigError` line.
