@@ -7,7 +7,7 @@
 # are the same cells. Resumable: `python -m benchmarks.learning --grid benchmarks/grid_hierarchy.yml
 # --out results/grid_hierarchy --workers 2` runs what is missing.
 defaults:
-  methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr]
+  methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr, hepn-res]
   seeds: [0, 1, 2]
   half_plane: true          # train in one half-plane, test the mirrored one
   transfer_factor: 2        # also scored at 2N

@@ -8,6 +8,7 @@ from torch import Tensor
 
 from sb3_hepn import HEPNPPO, make_vec_env
 from sb3_hepn.nn.egn import EGNLayer
+from sb3_hepn.nn.hepn import HEPN
 
 
 def random_orthogonal_np(rng: np.random.Generator, reflect: bool) -> np.ndarray:
@@ -34,11 +35,14 @@ def rotate(X: Tensor, Q: Tensor) -> Tensor:
 
 def scramble_coord_weights(module: torch.nn.Module, std: float = 0.5) -> None:
     """Large phi_x last layers in every EGN layer, so that coordinate updates are far from their
-    ~1e-3 initial size and really tested."""
+    ~1e-3 initial size and really tested, and open gates of a residual hierarchy (0 at
+    initialisation: the clusters would not enter the outputs at all)."""
     with torch.no_grad():
         for mod in module.modules():
             if isinstance(mod, EGNLayer):
                 mod.phi_x[-1].weight.normal_(0.0, std)
+            if isinstance(mod, HEPN) and mod.hierarchy_gate is not None:
+                mod.hierarchy_gate.normal_(0.0, 1.0)
 
 
 def team_return(venv, act, episodes_per_copy: int = 1) -> float:

@@ -159,6 +159,8 @@ def _cases(seed: int, n: int):
             if not {"hidden_dim", "message_dim"} <= _policy_params(ALGOS[algo]):  # an MLP (or ESP)
                 section["policy_kwargs"] = {}
             section["policy_kwargs"][key] = value
+            if key == "residual_hierarchy" and value is True:  # valid only with the neighbour readout
+                section["policy_kwargs"]["readout"] = "neighbours"
         else:
             section[key] = value
         yield algo, key, value, good, section
@@ -294,9 +296,9 @@ def test_accepted_values_build_a_model(tmp_path) -> None:
         _check_acts(model)
         built += 1
         off_policy += ALGOS[algo].off_policy
-        if built == 16:
+        if built >= 16 and off_policy >= 4:  # enough of both kinds
             break
-    assert built == 16 and off_policy >= 4
+    assert built >= 16 and off_policy >= 4, (built, off_policy)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -333,6 +335,30 @@ def test_resource_limits_fail_fast(tmp_path) -> None:
         section = {**BASE, **changes}
         with pytest.raises(ConfigError, match=message):
             load_config(_write(tmp_path, section, "hepn"), "rendezvous", "hepn")
+
+
+def test_residual_hierarchy_goes_with_the_neighbour_readout(tmp_path) -> None:
+    """Every combination of ``residual_hierarchy`` and ``readout`` in a file, for a method that
+    leaves both free and for one that fixes the readout: the residual hierarchy without the
+    neighbour readout is refused at load time in one line naming both keys, the others build."""
+    rng = random.Random(5)
+    for _ in range(24):
+        algo = rng.choice(["hepn", "hepn-knn", "hepn-nbr", "hepn-sac"])
+        section = yaml.safe_load(yaml.safe_dump(SAC_BASE if ALGOS[algo].off_policy else BASE))
+        kwargs = section.setdefault("policy_kwargs", {})
+        if rng.random() < 0.7:
+            kwargs["residual_hierarchy"] = rng.random() < 0.6
+        if "readout" not in ALGOS[algo].policy_fixed and rng.random() < 0.7:
+            kwargs["readout"] = rng.choice(["eq17", "neighbours"])
+        readout = {**kwargs, **ALGOS[algo].policy_fixed}.get("readout", "eq17")
+        if kwargs.get("residual_hierarchy") and readout != "neighbours":
+            with pytest.raises(ConfigError, match="residual_hierarchy needs readout: neighbours") as info:
+                load_config(_write(tmp_path, section, algo), "rendezvous", algo)
+            assert "\n" not in str(info.value) and f"{algo}" in str(info.value)
+        else:
+            config = load_config(_write(tmp_path, section, algo), "rendezvous", algo)
+            model = build_model(config, seed=0)
+            assert model.policy.residual_hierarchy is bool(kwargs.get("residual_hierarchy", False))
 
 
 def test_a_method_s_own_policy_arguments_cannot_be_overridden(tmp_path) -> None:

@@ -48,18 +48,26 @@ def _check_symmetry(policy, obs, q, t, rtol):
     return rel.item()
 
 
+#: the heads: Eq. 17, the neighbour readout, and the neighbour readout with a residual hierarchy
+HEADS = {
+    "eq17": dict(readout="eq17", partition="gaussian"),
+    "neighbours": dict(readout="neighbours", partition="knn_mincut"),
+    "residual": dict(readout="neighbours", partition="knn_mincut", residual_hierarchy=True),
+}
+
+
 @pytest.mark.parametrize("task", TASKS)
 @pytest.mark.parametrize("reflect", [False, True])
 @pytest.mark.parametrize("max_neighbours", [None, 2])
-@pytest.mark.parametrize("readout", ["eq17", "neighbours"])
-def test_actor_equivariant_value_invariant_untrained(task, reflect, max_neighbours, readout):
+@pytest.mark.parametrize("head", list(HEADS))
+def test_actor_equivariant_value_invariant_untrained(task, reflect, max_neighbours, head):
     venv, obs = _rows(task, n_agents=5, visual_range=0.8, max_neighbours=max_neighbours)
-    policy = _model(venv, readout=readout, partition="knn_mincut" if readout == "neighbours" else "gaussian").policy
-    scramble_coord_weights(policy)
+    policy = _model(venv, **HEADS[head]).policy
+    scramble_coord_weights(policy)  # and opens the residual hierarchy's gates
     g = torch.Generator().manual_seed(1)
     q = orthogonal_matrix(2, reflect, generator=g)  # float64: orthogonal to float64 precision
     t = torch.randn(2, generator=g, dtype=torch.float64) * 3
-    policy64 = _model(venv, readout=readout, partition=policy.partition).policy.double()
+    policy64 = _model(venv, **HEADS[head]).policy.double()
     policy64.load_state_dict(policy.state_dict())
     error64 = _check_symmetry(policy64, obs.double(), q, t, rtol=1e-9)
     error32 = _check_symmetry(policy, obs, q.float(), t.float(), rtol=1e-4)

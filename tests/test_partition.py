@@ -322,6 +322,76 @@ def test_temperature_one_is_the_plain_softmax_bit_for_bit() -> None:
     assert not torch.equal(o2.P, o.P)
 
 
+# ---------------------------------------------------------------- the residual hierarchy
+def _hierarchy_parameters(net: HEPN) -> list[torch.nn.Parameter]:
+    """The parameters after the low-level EGN: the cluster module and the high-level EGN."""
+    return [*net.ecm.parameters(), *net.egn_high.parameters()]
+
+
+@pytest.mark.parametrize("out", ["action", "value"])
+def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(out: str) -> None:
+    """Gates at 0: the outputs do not depend on the cluster module or the high-level EGN at all
+    (bit for bit, whatever their weights); opened, they do, and the gates get gradients at 0."""
+    torch.manual_seed(10)
+    X, H, A, mask = random_graph(B, M)
+    torch.manual_seed(0)
+    net = HEPN(
+        F,
+        HID,
+        n_channels=C,
+        n_clusters=K,
+        out=out,
+        partition="knn_mincut",
+        readout="neighbours",
+        residual_hierarchy=True,
+    ).double()
+    assert torch.equal(net.hierarchy_gate, torch.zeros(2, dtype=torch.float64))
+    field = "node_action" if out == "action" else "node_value"
+    before = getattr(net(X, H, A, mask, readout_nodes=None), field)
+    with torch.no_grad():
+        for param in _hierarchy_parameters(net):
+            param.normal_(0.0, 2.0)
+    after = getattr(net(X, H, A, mask, readout_nodes=None), field)
+    assert torch.equal(after, before)
+    after.square().sum().backward()
+    assert net.hierarchy_gate.grad.abs().min() > 0  # both gates learn from the first update
+    with torch.no_grad():
+        net.hierarchy_gate.fill_(0.5)
+    opened = getattr(net(X, H, A, mask, readout_nodes=None), field)
+    assert (opened - before).abs().max() > 1e-3
+
+
+def test_residual_hierarchy_partition_loss_trains_the_assignment_head_alone() -> None:
+    """With the residual hierarchy the partition loss has no gradient on the low-level EGN (nor on
+    the embedding before it) and a gradient on phi_p; without it, it reaches the low-level EGN."""
+    torch.manual_seed(11)
+    X, H, A, mask = random_graph(B, M)
+    for residual in (True, False):
+        torch.manual_seed(0)
+        net = HEPN(
+            F,
+            HID,
+            n_channels=C,
+            n_clusters=K,
+            partition="knn_mincut",
+            readout="neighbours",
+            residual_hierarchy=residual,
+        ).double()
+        net(X, H, A, mask).partition_loss.backward()
+        low = [p.grad for p in [*net.embed.parameters(), *net.egn_low.parameters()]]
+        low_norm = sum(0.0 if g is None else g.abs().sum().item() for g in low)
+        assert net.ecm.phi_p[-1].weight.grad.abs().max() > 0
+        assert (low_norm == 0.0) == residual, (residual, low_norm)
+    # the loss's value is the same assignment's: detaching changes gradients, not the forward
+    torch.manual_seed(0)
+    gated = HEPN(
+        F, HID, n_channels=C, n_clusters=K, partition="knn_mincut", readout="neighbours", residual_hierarchy=True
+    ).double()
+    torch.manual_seed(0)
+    plain = HEPN(F, HID, n_channels=C, n_clusters=K, partition="knn_mincut", readout="neighbours").double()
+    torch.testing.assert_close(gated(X, H, A, mask).partition_loss, plain(X, H, A, mask).partition_loss, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize(
     "kwargs, message",
     [
@@ -332,6 +402,10 @@ def test_temperature_one_is_the_plain_softmax_bit_for_bit() -> None:
         (dict(assignment_temperature=0.0), "assignment_temperature must be a positive number"),
         (dict(assignment_temperature=-1.0), "assignment_temperature must be a positive number"),
         (dict(assignment_temperature=math.inf), "assignment_temperature must be a positive number"),
+        (dict(residual_hierarchy=True), "residual_hierarchy needs readout='neighbours'"),
+        (dict(residual_hierarchy=True, readout="eq17"), "residual_hierarchy needs readout='neighbours'"),
+        (dict(residual_hierarchy=1, readout="neighbours"), "residual_hierarchy must be true or false"),
+        (dict(readout="eq16"), "readout must be one of"),
     ],
 )
 def test_bad_partition_arguments_are_one_line_errors(kwargs: dict, message: str) -> None:

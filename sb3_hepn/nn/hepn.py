@@ -24,6 +24,17 @@ Eq. 17 alone puts the action in the span of ``Xhat_map``, the ego's soft mix of 
 centroids: with K clusters, the command can point only where the clusters the ego belongs to
 are. The neighbour readout keeps every direction the flat EGN has and adds the hierarchy's.
 
+``residual_hierarchy=True`` (with the neighbour readout) makes the hierarchy a residual branch of
+the flat EGN::
+
+    Xhat_map <- g_x Xhat_map,   H_map <- g_h H_map,   g_x = g_h = 0 at initialisation
+    L_part   = L(P(H^(L) detached))                    trains the assignment head phi_p alone
+
+so the untrained network is the flat EGN's (the clusters enter as zeros), the gates grow only
+where the policy gradient finds the clusters useful, and the partition loss shapes the
+assignment without reshaping the low-level features the readout relies on. The gates are
+scalars: every symmetry is kept.
+
 Decisions (where the paper leaves room; docs/method.md, "What is reconstructed"):
 
 - the heads are evaluated at node 0 (the ego) only, unless ``readout_nodes`` asks for more
@@ -63,6 +74,17 @@ from sb3_hepn.nn.readout import NeighbourReadout
 OUTPUTS = ("action", "value", "q")
 #: the heads: Eq. 16 and 17 (the paper's), or the flat EGN's neighbour readout with the clusters added
 READOUTS = ("eq17", "neighbours")
+
+
+def check_readout(readout: str, residual_hierarchy: bool = False) -> None:
+    """Refuse a readout that is not one of :data:`READOUTS`, or a residual hierarchy without the
+    neighbour readout (Eq. 17's action is the hierarchy's alone: gated to 0 it would be 0), in one line."""
+    if readout not in READOUTS:
+        raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
+    if not isinstance(residual_hierarchy, bool):
+        raise ValueError(f"residual_hierarchy must be true or false, got {residual_hierarchy!r}")
+    if residual_hierarchy and readout != "neighbours":
+        raise ValueError(f"residual_hierarchy needs readout='neighbours', got readout={readout!r}")
 
 
 class ActionModule(nn.Module):
@@ -161,6 +183,10 @@ class HEPN(nn.Module):
     :param coord_hidden_dim: hidden width of the phi_x MLPs (None: ``message_dim``)
     :param message_dim: width of the edge messages and edge MLPs (None: ``hidden_dim``, as
         EGNN); they run on M^2 edges per graph and dominate the cost
+    :param residual_hierarchy: the hierarchy as a residual branch of the flat EGN (needs
+        ``readout="neighbours"``): ``Xhat_map`` and ``H_map`` enter the readout times scalar gates
+        that start at 0, and the partition loss reads the assignment of the detached low-level
+        features (it trains ``phi_p`` alone); see the module docstring
     """
 
     def __init__(
@@ -182,12 +208,12 @@ class HEPN(nn.Module):
         partition_k: int = 2,
         assignment_temperature: float = 1.0,
         readout: str = "eq17",
+        residual_hierarchy: bool = False,
     ) -> None:
         super().__init__()
         if out not in OUTPUTS:
             raise ValueError(f"out must be one of {OUTPUTS}, got {out!r}")
-        if readout not in READOUTS:
-            raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
+        check_readout(readout, residual_hierarchy)
         check_partition_arguments(partition, partition_k, assignment_temperature)
         self.out, self.sigma, self.beta = out, sigma, beta
         self.partition, self.partition_k = partition, partition_k
@@ -215,6 +241,8 @@ class HEPN(nn.Module):
             self.action_module = ActionModule(hidden_dim, n_channels, hidden_dim, out_act=True)
             self.phi_v = nn.Linear(hidden_dim, 1) if out == "value" else None
         self.q_head = QHead(hidden_dim) if out == "q" else None
+        # residual_hierarchy: the gates (g_x, g_h) of the cluster vectors and scalars, from 0
+        self.hierarchy_gate = nn.Parameter(torch.zeros(2)) if residual_hierarchy else None
 
     def forward(
         self,
@@ -252,12 +280,16 @@ class HEPN(nn.Module):
             with_partition_loss = torch.is_grad_enabled()
         part = None
         if with_partition_loss and self.partition != "none":
-            cut, orth = self.partition_terms(g.P, X0, A, mask, node_types)
+            # residual_hierarchy: the loss trains phi_p, not the low-level EGN the readout reads
+            P = g.P if self.hierarchy_gate is None else self.ecm.assign(HL.detach(), mask)
+            cut, orth = self.partition_terms(P, X0, A, mask, node_types)
             part = cut + self.beta * orth
         # heads at the readout nodes only (the ego, or every agent of a team graph)
         sl = slice(0, readout_nodes)
         node_action = node_value = H_out = None
         if self.neighbour_readout is not None:
+            if self.hierarchy_gate is not None:  # the clusters enter as a residual, from 0
+                Xhat_map, H_map = self.hierarchy_gate[0] * Xhat_map, self.hierarchy_gate[1] * H_map
             basis = torch.cat([Xhat[:, sl], X0[:, sl, 1:2], Xhat_map[:, sl]], 2)
             y = self.neighbour_readout(XL, HL, A, basis, H_map[:, sl])
             node_action, node_value, H_out = (y, None, None) if self.out == "action" else (None, y, y)

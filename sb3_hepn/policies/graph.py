@@ -22,7 +22,7 @@ from torch import nn
 
 from envs.layout import GraphLayout, ObservationLayout
 from sb3_hepn.nn.heads import EGNNHead, GNNHead, GraphHead, HEPNHead
-from sb3_hepn.nn.hepn import READOUTS
+from sb3_hepn.nn.hepn import check_readout
 from sb3_hepn.nn.hierarchy import check_partition_arguments
 from sb3_hepn.policies.base import MAPPOPolicy
 from sb3_hepn.policies.mlp import MAPPOMlpPolicy  # noqa: F401  (the old import path, kept for saved models)
@@ -52,6 +52,7 @@ HEPN_ARGUMENTS = (
     "partition_k",
     "assignment_temperature",
     "readout",
+    "residual_hierarchy",
 )
 
 
@@ -171,6 +172,10 @@ class HEPNPolicy(GraphPolicy):
         paper's; the action lies in the span of the ego's remapped cluster centroids) or
         ``"neighbours"`` (the flat EGN's neighbour readout on the low-level graph, with the remapped
         clusters as more basis vectors: every direction EGNN can command, and the hierarchy's)
+    :param residual_hierarchy: with ``readout="neighbours"``, the hierarchy as a residual branch
+        of the flat EGN: the cluster vectors and scalars enter the readout times gates that start
+        at 0 (the untrained policy is the flat EGN's), and the partition loss trains the
+        assignment head alone, on detached low-level features
     :param kwargs: the shared graph arguments of :class:`GraphPolicy` (``hidden_dim=64``,
         ``n_layers=1``: EGN layers before the cluster module, ``message_dim=16``, ``use_sin``,
         ``team_critic``) and those of :class:`~sb3_hepn.policies.base.MAPPOPolicy`
@@ -192,13 +197,13 @@ class HEPNPolicy(GraphPolicy):
         partition_k: int = 2,
         assignment_temperature: float = 1.0,
         readout: str = "eq17",
+        residual_hierarchy: bool = False,
         **kwargs: Any,
     ) -> None:
         _check_positive_ints(n_high_layers=n_high_layers, n_clusters=n_clusters)
         check_partition_arguments(partition, partition_k, assignment_temperature)
-        if readout not in READOUTS:
-            raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
-        self.readout = readout
+        check_readout(readout, residual_hierarchy)
+        self.readout, self.residual_hierarchy = readout, residual_hierarchy
         self.n_high_layers, self.n_clusters, self.pooling = n_high_layers, n_clusters, pooling
         self.sigma, self.beta, self.coord_hidden_dim = sigma, beta, coord_hidden_dim
         self.partition, self.partition_k = partition, partition_k

@@ -116,6 +116,12 @@ ALGOS: dict[str, AlgoSpec] = {
         policy_fixed={"partition": "knn_mincut", "readout": "neighbours"},
         description="HEPN with the kNN normalised cut and the flat EGN's neighbour readout, the clusters added",
     ),
+    "hepn-res": AlgoSpec(
+        HEPNPPO,
+        "HEPNPolicy",
+        policy_fixed={"partition": "knn_mincut", "readout": "neighbours", "residual_hierarchy": True},
+        description="hepn-nbr with the hierarchy as a residual from 0 (gated clusters, detached partition loss)",
+    ),
     "hepn": AlgoSpec(HEPNPPO, "HEPNPolicy", description="HEPN actor and critic, partition loss"),
     # off-policy: HEPNSAC (whole-team replay, the radially squashed Gaussian, twin team Q critics)
     "mlp-sac": AlgoSpec(HEPNSAC, "MlpPolicy", description="SAC with an MLP actor and MLP Q critics (not equivariant)"),

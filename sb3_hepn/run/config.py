@@ -578,6 +578,7 @@ def validate_section(
     policy_kwargs = {
         key: _checked(policy_fields[key], value, at.key(f"policy_kwargs.{key}")) for key, value in policy_kwargs.items()
     }
+    _check_residual_hierarchy({**policy_kwargs, **spec.policy_fixed}, at)
     default_optimizer = policy_params["optimizer_class"].default if "optimizer_class" in policy_params else None
     _check_optimizer(policy_kwargs, default_optimizer, at)
 
@@ -646,6 +647,17 @@ def _check_optimizer(policy_kwargs: dict[str, Any], default: type | None, at: _W
             f"{at.key('policy_kwargs.optimizer_kwargs')}: {optimizer.__name__} refuses them "
             f"({type(exc).__name__}: {exc})"
         ) from None
+
+
+def _check_residual_hierarchy(policy_kwargs: dict[str, Any], at: _Where) -> None:
+    """``residual_hierarchy: true`` gates what the hierarchy adds to the neighbour readout: it needs
+    ``readout: neighbours`` (the method's or the file's)."""
+    readout = policy_kwargs.get("readout", "eq17")
+    if policy_kwargs.get("residual_hierarchy") and readout != "neighbours":
+        raise ConfigError(
+            f"{at.any_of('policy_kwargs.residual_hierarchy', 'policy_kwargs.readout')}: residual_hierarchy "
+            f"needs readout: neighbours, got readout {short_repr(readout)}"
+        )
 
 
 def _check_expert(task: str, env: Any, algo_kwargs: dict[str, Any], at: _Where) -> None:

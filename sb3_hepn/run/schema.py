@@ -243,6 +243,7 @@ POLICY_FIELDS: dict[str, Field] = {
     "partition_k": Field("int", 1, 64),
     "assignment_temperature": _positive(1e6),
     "readout": Field("choice", choices=READOUTS),
+    "residual_hierarchy": Field("bool"),
     "pooling": Field("choice", choices=("mean", "sum")),
     "sigma": _positive(1e6),
     "beta": _nonnegative(1e6),

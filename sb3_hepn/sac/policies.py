@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from envs.layout import ObservationLayout
 from sb3_hepn.nn.heads import EGNNHead, HEPNHead
-from sb3_hepn.nn.hepn import READOUTS
+from sb3_hepn.nn.hepn import check_readout
 from sb3_hepn.nn.hierarchy import check_partition_arguments
 from sb3_hepn.policies.base import AuxiliaryLosses, local_rows, outputs_and_losses, subclass_arguments
 from sb3_hepn.policies.distributions import RadialSquashedGaussian
@@ -362,6 +362,8 @@ class HEPNSACPolicy(TeamSACPolicy):
     :param partition_k: HEPN: neighbours per node of the kNN graph
     :param assignment_temperature: HEPN: T of the soft assignment
     :param readout: HEPN: ``"eq17"`` or ``"neighbours"`` (:data:`~sb3_hepn.nn.hepn.READOUTS`)
+    :param residual_hierarchy: HEPN, with ``readout="neighbours"``: the hierarchy as a residual
+        branch from 0 (:class:`~sb3_hepn.nn.hepn.HEPN`)
     :param use_sin: the actor also reads ``sin(theta)`` (then only SO(2)-equivariant)
     :param kwargs: the arguments of :class:`TeamSACPolicy` (``log_std_init``, ``n_critics``, ...)
     """
@@ -389,6 +391,7 @@ class HEPNSACPolicy(TeamSACPolicy):
         partition_k: int = 2,
         assignment_temperature: float = 1.0,
         readout: str = "eq17",
+        residual_hierarchy: bool = False,
         use_sin: bool = False,
         **kwargs: Any,
     ) -> None:
@@ -410,14 +413,14 @@ class HEPNSACPolicy(TeamSACPolicy):
         if message_dim is not None:
             _check_positive_ints(message_dim=message_dim)
         check_partition_arguments(partition, partition_k, assignment_temperature)
-        if readout not in READOUTS:
-            raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
+        check_readout(readout, residual_hierarchy)
         self.network, self.q_form = network, q_form
         self.hidden_dim, self.n_layers, self.message_dim = hidden_dim, n_layers, message_dim
         self.coord_hidden_dim, self.n_high_layers, self.n_clusters = coord_hidden_dim, n_high_layers, n_clusters
         self.pooling, self.sigma, self.beta = pooling, sigma, beta
         self.partition, self.partition_k = partition, partition_k
         self.assignment_temperature, self.readout = float(assignment_temperature), readout
+        self.residual_hierarchy = residual_hierarchy
         self.use_sin = bool(use_sin)
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
