@@ -474,6 +474,18 @@ def test_policy_diagnostics_are_in_range(partition: str) -> None:
         assert policy.partition_diagnostics(obs) == stats  # deterministic, and never with gradients
 
 
+def test_policy_diagnostics_report_the_residual_hierarchy_gates() -> None:
+    venv, obs = _rows("pursuit", n_agents=4, visual_range=0.8)
+    policy = _model(venv, partition="knn_mincut", readout="neighbours", residual_hierarchy=True).policy
+    stats = policy.partition_diagnostics(obs)
+    assert stats["gate_x"] == 0.0 and stats["gate_h"] == 0.0 and "cut" in stats
+    with torch.no_grad():
+        policy.actor.network.hierarchy_gate.copy_(torch.tensor([0.25, -1.5]))
+    stats = policy.partition_diagnostics(obs)
+    assert (stats["gate_x"], stats["gate_h"]) == (0.25, -1.5)
+    assert "gate_x" not in _model(venv, partition="knn_mincut", readout="neighbours").policy.partition_diagnostics(obs)
+
+
 # ---------------------------------------------------------------- HEPNPolicy with each option
 def _outputs(policy, obs: Tensor):
     layout = policy.layout

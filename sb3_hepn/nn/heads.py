@@ -140,7 +140,9 @@ class HEPNHead(GraphHead):
         - ``coherence``: :func:`~sb3_hepn.nn.hierarchy.spatial_coherence` of the hard assignment
           (mean distance within a cluster / between clusters, pooled over the rows), and
           ``coherence_random`` the same for a random partition with the same cluster sizes
-          (shuffled with ``seed``); lower than random: spatially coherent clusters.
+          (shuffled with ``seed``); lower than random: spatially coherent clusters;
+        - ``gate_x``, ``gate_h``: with ``residual_hierarchy``, the gates of the cluster vectors and
+          scalars (0: the hierarchy does not enter the outputs).
 
         Reads the network up to the assignment only; call it without gradients.
         """
@@ -160,6 +162,8 @@ class HEPNHead(GraphHead):
             coherence=spatial_coherence(positions, labels),
             coherence_random=spatial_coherence(positions, random_partition_like(labels, generator)),
         )
+        if network.hierarchy_gate is not None:
+            stats.update(gate_x=network.hierarchy_gate[0], gate_h=network.hierarchy_gate[1])
         return stats
 
     def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:
