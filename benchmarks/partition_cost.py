@@ -1,9 +1,10 @@
 """The cost per update of each partition option of HEPN, side by side in one run.
 
-One HEPN model per option (``HEPNPolicy(partition=...)``, the policy's defaults otherwise) on one
+One HEPN model per option (``HEPNPolicy(partition=...)``, and the neighbour readout with and
+without the residual hierarchy; the policy's defaults otherwise), and the flat EGNN, on one
 Pursuit VecEnv (``--copies`` env copies of ``--agents`` agents, the shipped rollout: ``n_steps``
 50, one full-batch minibatch, 5 epochs, ``gradient_chunk_size`` 4096). Each model collects one
-rollout (the same one: the options share their initial parameters and differ only in the loss),
+rollout (the HEPN options share their initial parameters and differ in the loss or the readout),
 then ``model.train()`` is timed ``--repeats`` times on it, the options interleaved so that drift
 of the machine spreads over all of them. ``train()`` includes the update log's partition
 diagnostics; ``gaussian-today`` is the original loss without them, today's update exactly.
@@ -21,28 +22,37 @@ import json
 import statistics
 import time
 
-#: the timed variants: (name, partition, whether the update logs the diagnostics)
-VARIANTS: tuple[tuple[str, str, bool], ...] = (
-    ("gaussian-today", "gaussian", False),
-    ("gaussian", "gaussian", True),
-    ("knn_mincut", "knn_mincut", True),
-    ("task", "task", True),
-    ("none", "none", True),
+#: the timed variants: (name, policy, its arguments, whether the update logs the diagnostics); the
+#: flat EGNN last, for the cost of the hierarchy itself
+VARIANTS: tuple[tuple[str, str, dict, bool], ...] = (
+    ("gaussian-today", "HEPNPolicy", {"partition": "gaussian"}, False),
+    ("gaussian", "HEPNPolicy", {"partition": "gaussian"}, True),
+    ("knn_mincut", "HEPNPolicy", {"partition": "knn_mincut"}, True),
+    ("task", "HEPNPolicy", {"partition": "task"}, True),
+    ("none", "HEPNPolicy", {"partition": "none"}, True),
+    ("knn_mincut-neighbours", "HEPNPolicy", {"partition": "knn_mincut", "readout": "neighbours"}, True),
+    (
+        "knn_mincut-residual",
+        "HEPNPolicy",
+        {"partition": "knn_mincut", "readout": "neighbours", "residual_hierarchy": True},
+        True,
+    ),
+    ("egnn", "EGNNPolicy", {}, True),
 )
 
 
-def build(partition: str, diagnostics: bool, agents: int, copies: int, seed: int):
-    """A HEPN model with ``partition`` that has collected one rollout (and trained once on it)."""
+def build(policy: str, policy_kwargs: dict, diagnostics: bool, agents: int, copies: int, seed: int):
+    """A model of ``policy`` that has collected one rollout (and trained once on it)."""
     from sb3_hepn import HEPNPPO, make_vec_env
 
     venv = make_vec_env("pursuit", copies, dict(n_agents=agents, visual_range=1.0), seed=seed)
     model = HEPNPPO(
-        "HEPNPolicy",
+        policy,
         venv,
         n_steps=50,
         gradient_chunk_size=4096,
         seed=seed,
-        policy_kwargs=dict(layout=venv.layout, partition=partition),
+        policy_kwargs=dict(layout=venv.layout, **policy_kwargs),
     )
     if not diagnostics:
         model.policy.partition_diagnostics = None  # the update log skips them, as it did before
@@ -62,7 +72,10 @@ def main(argv: list[str] | None = None) -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    models = {name: build(part, diag, args.agents, args.copies, args.seed) for name, part, diag in VARIANTS}
+    models = {
+        name: build(policy, kwargs, diag, args.agents, args.copies, args.seed)
+        for name, policy, kwargs, diag in VARIANTS
+    }
     times: dict[str, list[float]] = {name: [] for name in models}
     for _ in range(args.repeats):
         for name, model in models.items():
