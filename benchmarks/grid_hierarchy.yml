@@ -2,7 +2,8 @@
 # partition options against HEPN without its partition loss and the flat EGNN, at the team sizes
 # where clusters have something to group, from the team reward alone. `hepn` is today's loss
 # (gaussian), `hepn-knn` MinCutPool's normalised cut on the k-nearest-neighbour graph, `hepn-task`
-# the same cut on the task's links (docs/method.md, "Partition loss"). Budgets and visual ranges are
+# the same cut on the task's links (docs/method.md, "Partition loss"), `hepn-nbr` the kNN cut with the
+# flat EGN's neighbour readout, `hepn-res` that with the hierarchy a residual from 0. Budgets and visual ranges are
 # those of benchmarks/grid.yml, so its N = 8 cells of egnn, hepn-nopart and hepn (seeds 0 to 2)
 # are the same cells. Resumable: `python -m benchmarks.learning --grid benchmarks/grid_hierarchy.yml
 # --out results/grid_hierarchy --workers 2` runs what is missing.
