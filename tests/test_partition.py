@@ -328,14 +328,11 @@ def _hierarchy_parameters(net: HEPN) -> list[torch.nn.Parameter]:
     return [*net.ecm.parameters(), *net.egn_high.parameters()]
 
 
-@pytest.mark.parametrize("out", ["action", "value"])
-def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(out: str) -> None:
-    """Gates at 0: the outputs do not depend on the cluster module or the high-level EGN at all
-    (bit for bit, whatever their weights); opened, they do, and the gates get gradients at 0."""
-    torch.manual_seed(10)
-    X, H, A, mask = random_graph(B, M)
+def _neighbour_hepn(residual: bool, out: str = "action") -> HEPN:
+    """A float64 HEPN with the kNN cut and the neighbour readout, the same parameters for either
+    ``residual`` (seeded; the gates are extra parameters created last)."""
     torch.manual_seed(0)
-    net = HEPN(
+    return HEPN(
         F,
         HID,
         n_channels=C,
@@ -343,8 +340,17 @@ def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(ou
         out=out,
         partition="knn_mincut",
         readout="neighbours",
-        residual_hierarchy=True,
+        residual_hierarchy=residual,
     ).double()
+
+
+@pytest.mark.parametrize("out", ["action", "value"])
+def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(out: str) -> None:
+    """Gates at 0: the outputs do not depend on the cluster module or the high-level EGN at all
+    (bit for bit, whatever their weights); opened, they do, and the gates get gradients at 0."""
+    torch.manual_seed(10)
+    X, H, A, mask = random_graph(B, M)
+    net = _neighbour_hepn(residual=True, out=out)
     assert torch.equal(net.hierarchy_gate, torch.zeros(2, dtype=torch.float64))
     field = "node_action" if out == "action" else "node_value"
     before = getattr(net(X, H, A, mask, readout_nodes=None), field)
@@ -367,28 +373,14 @@ def test_residual_hierarchy_partition_loss_trains_the_assignment_head_alone() ->
     torch.manual_seed(11)
     X, H, A, mask = random_graph(B, M)
     for residual in (True, False):
-        torch.manual_seed(0)
-        net = HEPN(
-            F,
-            HID,
-            n_channels=C,
-            n_clusters=K,
-            partition="knn_mincut",
-            readout="neighbours",
-            residual_hierarchy=residual,
-        ).double()
+        net = _neighbour_hepn(residual)
         net(X, H, A, mask).partition_loss.backward()
         low = [p.grad for p in [*net.embed.parameters(), *net.egn_low.parameters()]]
         low_norm = sum(0.0 if g is None else g.abs().sum().item() for g in low)
         assert net.ecm.phi_p[-1].weight.grad.abs().max() > 0
         assert (low_norm == 0.0) == residual, (residual, low_norm)
     # the loss's value is the same assignment's: detaching changes gradients, not the forward
-    torch.manual_seed(0)
-    gated = HEPN(
-        F, HID, n_channels=C, n_clusters=K, partition="knn_mincut", readout="neighbours", residual_hierarchy=True
-    ).double()
-    torch.manual_seed(0)
-    plain = HEPN(F, HID, n_channels=C, n_clusters=K, partition="knn_mincut", readout="neighbours").double()
+    gated, plain = _neighbour_hepn(residual=True), _neighbour_hepn(residual=False)
     torch.testing.assert_close(gated(X, H, A, mask).partition_loss, plain(X, H, A, mask).partition_loss, rtol=0, atol=0)
 
 
