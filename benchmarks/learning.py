@@ -38,7 +38,7 @@ import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -159,12 +159,14 @@ def shrink(config) -> None:
         config.policy_kwargs["net_arch"] = [16]
 
 
-def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]:
+def run_cell(cell: dict[str, Any], version: str | None = None, prepare: Callable | None = None) -> dict[str, Any]:
     """Train and evaluate one grid cell (runs in a worker process or a Ray task).
 
     :param cell: the cell's settings
     :param version: the code version the run's processes loaded (:func:`code_version` when the
         grid started); None: read it now, before this process imports the trainer
+    :param prepare: called with the built model before training (an intervention of a probe,
+        e.g. ``benchmarks.gate_probe``); None: the cell as the grid runs it
     """
     version = version or code_version()
     import torch
@@ -197,6 +199,8 @@ def run_cell(cell: dict[str, Any], version: str | None = None) -> dict[str, Any]
 
     start = time.perf_counter()
     model = build_model(config, seed)
+    if prepare is not None:
+        prepare(model)
     model.learn(config.n_timesteps, callback=Episodes())
     train_seconds = time.perf_counter() - start
     n_eval = cell["eval_episodes"]
