@@ -76,8 +76,9 @@ def _row(name: str, result: dict[str, Any]) -> str:
     score = result["in_dist"]
     part = result.get("partition") or {}
     gates = " / ".join(f"{part[k]:.3f}" for k in ("gate_x", "gate_h") if k in part) or "-"
+    collisions = f"{score['collisions_mean']:.0f}" if "collisions_mean" in score else "-"  # not every task's metric
     return (
-        f"| {name} | {result['seed']} | {score['normalised_score']:.2f} | {score['collisions_mean']:.0f} "
+        f"| {name} | {result['seed']} | {score['normalised_score']:.2f} | {collisions} "
         f"| {gates} | {result['train_seconds']:.0f} |"
     )
 
@@ -95,13 +96,14 @@ def report(out: Path, grid_out: Path | None) -> str:
         "| run | seed | score | collisions | g_x / g_h | train s |",
         "|---|---|---|---|---|---|",
     ]
-    for path in sorted((out / "cells").glob("*.json")):
-        result = json.loads(path.read_text())
+    probes = [json.loads(path.read_text()) for path in sorted((out / "cells").glob("*.json"))]
+    cells = {cell_name(result): result for result in probes}
+    for key, probed in sorted(cells.items()):  # per grid cell: the grid's own runs, then the probes
         for method in ("egnn", METHOD) if grid_out else ():
-            grid_cell = grid_out / "cells" / f"{cell_name({**result, 'method': method})}.json"
+            grid_cell = grid_out / "cells" / f"{cell_name({**probed, 'method': method})}.json"
             if grid_cell.exists():
                 lines.append(_row(f"{method} (grid)", json.loads(grid_cell.read_text())))
-        lines.append(_row(f"hepn-res, {result['variant']}", result))
+        lines += [_row(f"{METHOD}, {r['variant']}", r) for r in probes if cell_name(r) == key]
     text = "\n".join(lines) + "\n"
     (out / "gate_probe.md").write_text(text)
     return text
@@ -117,13 +119,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", required=True, help="output folder (cells/ and gate_probe.md)")
     parser.add_argument("--grid-out", help="the grid's output folder, for the egnn and hepn-res cells beside")
     parser.add_argument("--report-only", action="store_true", help="only rewrite gate_probe.md")
+    parser.add_argument("--smoke", action="store_true", help="tiny networks and rollouts (tests)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     if not args.report_only:
         with open(args.grid) as f:
             spec = yaml.safe_load(f)
         wanted = {(args.task, args.n_agents, METHOD, seed) for seed in args.seeds}
-        cells = [c for c in grid_cells(spec) if (c["task"], c["n_agents"], c["method"], c["seed"]) in wanted]
+        cells = grid_cells(spec, smoke=args.smoke)
+        cells = [c for c in cells if (c["task"], c["n_agents"], c["method"], c["seed"]) in wanted]
         if len(cells) != len(wanted):
             parser.error(f"the grid has no {METHOD} cell for every seed of {args.task} N = {args.n_agents}")
         for variant in args.variants:
