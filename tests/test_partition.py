@@ -32,6 +32,7 @@ from sb3_hepn.nn.hierarchy import (
     squared_distances,
     task_adjacency,
 )
+from sb3_hepn.nn.readout import NeighbourReadout
 from sb3_hepn.policies import HEPNPolicy
 from tests.helpers import random_orthogonal, rotate, scramble_coord_weights
 from tests.test_hepn_policy import _model, _rows
@@ -329,8 +330,9 @@ def _hierarchy_parameters(net: HEPN) -> list[torch.nn.Parameter]:
 
 
 def _neighbour_hepn(residual: bool, out: str = "action") -> HEPN:
-    """A float64 HEPN with the kNN cut and the neighbour readout, the same parameters for either
-    ``residual`` (seeded; the gates are extra parameters created last)."""
+    """A float64 HEPN with the kNN cut and the neighbour readout, the same parameters up to the
+    readout for either ``residual`` (seeded; the residual readout's first layer is initialised
+    with another fan-in, and the gates are extra parameters created last)."""
     torch.manual_seed(0)
     return HEPN(
         F,
@@ -365,6 +367,22 @@ def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(ou
         net.hierarchy_gate.fill_(0.5)
     opened = getattr(net(X, H, A, mask, readout_nodes=None), field)
     assert (opened - before).abs().max() > 1e-3
+
+
+@pytest.mark.parametrize("out", ["action", "value"])
+def test_residual_readout_starts_with_the_flat_readouts_weight_distribution(out: str) -> None:
+    """The closed residual readout is the flat EGN's function, and its first layer is drawn as the
+    flat EGN's is, with the fan-in of the live inputs ([Xhat, v] pairs, h, m), not of all inputs
+    (the gated cluster pairs and H_map start at 0): a larger fan-in would shrink the live weights."""
+    flat = NeighbourReadout(HID, HID, C, C + 1, out=out).phi_o[0]  # the flat EGN's readout (EGNNHead)
+    gated = _neighbour_hepn(residual=True, out=out).neighbour_readout.phi_o[0]
+    plain = _neighbour_hepn(residual=False, out=out).neighbour_readout.phi_o[0]
+    assert gated.in_features == plain.in_features > flat.in_features  # the clusters' inputs are there
+    flat_bound = 1 / math.sqrt(flat.in_features)
+    for layer, bound in ((gated, flat_bound), (plain, 1 / math.sqrt(plain.in_features))):
+        weights = layer.weight.detach().abs()  # uniform in (-bound, bound), hundreds of draws
+        assert weights.max() <= bound and weights.max() > 0.8 * bound and layer.bias.abs().max() <= bound
+    assert 1 / math.sqrt(plain.in_features) < 0.8 * flat_bound
 
 
 def test_residual_hierarchy_partition_loss_trains_the_assignment_head_alone() -> None:

@@ -234,6 +234,8 @@ class HEPN(nn.Module):
                 extra_dim=hidden_dim,  # H_map
                 out="action" if out == "action" else "value",
                 value_head=out == "value",
+                # residual_hierarchy: [Xhat, v] live, the gated clusters at 0: initialised as the flat EGN's
+                init_basis=n_channels + 1 if residual_hierarchy else None,
             )
         elif out == "action":
             self.action_module = ActionModule(hidden_dim, n_channels, n_channels)

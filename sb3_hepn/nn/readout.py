@@ -37,6 +37,10 @@ class NeighbourReadout(nn.Module):
     :param extra_dim: size of the extra invariant scalars ``z_i`` (0: none)
     :param out: ``"action"`` (B coefficients and the neighbour term) or ``"value"`` (features)
     :param value_head: with ``out="value"``, end in ``V = phi_v(s)``; False: return ``s``
+    :param init_basis: the basis vectors that are live at initialisation, the first ``init_basis``
+        (None: all). The others and the extra scalars then start at 0 (a residual branch behind a
+        closed gate), and ``phi_o``'s first layer is initialised with the fan-in of the live inputs
+        alone: the readout starts as one built without the others (the same weight distribution)
     """
 
     def __init__(
@@ -48,6 +52,7 @@ class NeighbourReadout(nn.Module):
         extra_dim: int = 0,
         out: str = "action",
         value_head: bool = True,
+        init_basis: int | None = None,
     ) -> None:
         super().__init__()
         if out not in OUTS:
@@ -72,6 +77,8 @@ class NeighbourReadout(nn.Module):
                 nn.Linear(readout_in, hidden_dim), nn.SiLU(), nn.Linear(hidden_dim, hidden_dim), nn.SiLU()
             )
             self.phi_v = nn.Linear(hidden_dim, 1) if value_head else None
+        if init_basis is not None:  # the fan-in of the live inputs: basis pairs of the first init_basis, h_i, m_i
+            init_split_linear((self.phi_o[0],), init_basis * (init_basis + 1) // 2 + hidden_dim + message_dim)
 
     def forward(self, X: Tensor, H: Tensor, A: Tensor, basis: Tensor, extra: Tensor | None = None) -> Tensor:
         """
