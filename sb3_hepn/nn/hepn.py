@@ -30,7 +30,8 @@ the flat EGN::
     Xhat_map <- g_x Xhat_map,   H_map <- g_h H_map,   g_x = g_h = 0 at initialisation
     L_part   = L(P(H^(L) detached))                    trains the assignment head phi_p alone
 
-so the untrained network is the flat EGN's (the clusters enter as zeros), the gates grow only
+so the untrained network is the flat EGN's (the clusters enter as zeros, and the readout's first
+layer is drawn with the fan-in of its live inputs, as the flat EGN's is), the gates grow only
 where the policy gradient finds the clusters useful, and the partition loss shapes the
 assignment without reshaping the low-level features the readout relies on. The gates are
 scalars: every symmetry is kept.
