@@ -3,12 +3,13 @@
 # where clusters have something to group, from the team reward alone. `hepn` is today's loss
 # (gaussian), `hepn-knn` MinCutPool's normalised cut on the k-nearest-neighbour graph, `hepn-task`
 # the same cut on the task's links (docs/method.md, "Partition loss"), `hepn-nbr` the kNN cut with the
-# flat EGN's neighbour readout, `hepn-res` that with the hierarchy a residual from 0. Budgets and visual ranges are
+# flat EGN's neighbour readout, `hepn-res` that with the hierarchy a residual from 0, `hepn-res-vec`
+# that with the cluster vectors alone (no cluster scalars in the readout). Budgets and visual ranges are
 # those of benchmarks/grid.yml, so its N = 8 cells of egnn, hepn-nopart and hepn (seeds 0 to 2)
 # are the same cells. Resumable: `python -m benchmarks.learning --grid benchmarks/grid_hierarchy.yml
 # --out results/grid_hierarchy --workers 2` runs what is missing.
 defaults:
-  methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr, hepn-res]
+  methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr, hepn-res, hepn-res-vec]
   seeds: [0, 1, 2]
   half_plane: true          # train in one half-plane, test the mirrored one
   transfer_factor: 2        # also scored at 2N

@@ -5,7 +5,7 @@
 # `python -m benchmarks.learning --grid benchmarks/grid_hierarchy_guided.yml
 # --out results/grid_hierarchy_guided --workers 2`.
 defaults:
-  methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr, hepn-res]
+  methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr, hepn-res, hepn-res-vec]
   seeds: [0, 1, 2]
   half_plane: true
   transfer_factor: 2

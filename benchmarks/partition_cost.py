@@ -1,16 +1,16 @@
 """The cost per update of each partition option of HEPN, side by side in one run.
 
 One HEPN model per option (``HEPNPolicy(partition=...)``, and the neighbour readout with and
-without the residual hierarchy; the policy's defaults otherwise), and the flat EGNN, on one
-Pursuit VecEnv (``--copies`` env copies of ``--agents`` agents, the shipped rollout: ``n_steps``
-50, one full-batch minibatch, 5 epochs, ``gradient_chunk_size`` 4096). Each model collects one
-rollout (the HEPN options share their initial parameters and differ in the loss or the readout),
-then ``model.train()`` is timed ``--repeats`` times on it, the options interleaved so that drift
-of the machine spreads over all of them. ``train()`` includes the update log's partition
-diagnostics; ``gaussian-today`` is the original loss without them, today's update exactly.
-Prints one JSON line per option: median and spread of the seconds per update, and the ratios of
-its median and of its fastest update to ``gaussian-today``'s (on a busy machine the fastest are
-the steadier); one torch thread by default.
+without the residual hierarchy, with and without its cluster scalars; the policy's defaults
+otherwise), and the flat EGNN, on one Pursuit VecEnv (``--copies`` env copies of ``--agents``
+agents, the shipped rollout: ``n_steps`` 50, one full-batch minibatch, 5 epochs,
+``gradient_chunk_size`` 4096). Each model collects one rollout (the HEPN options share their
+initial parameters and differ in the loss or the readout), then ``model.train()`` is timed
+``--repeats`` times on it, the options interleaved so that drift of the machine spreads over all of
+them. ``train()`` includes the update log's partition diagnostics; ``gaussian-today`` is the
+original loss without them, today's update exactly. Prints one JSON line per option: median and
+spread of the seconds per update, and the ratios of its median and of its fastest update to
+``gaussian-today``'s (on a busy machine the fastest are the steadier); one torch thread by default.
 
 Run: ``python -m benchmarks.partition_cost [--agents 8] [--repeats 7] [--threads 1]``
 """
@@ -35,6 +35,12 @@ VARIANTS: tuple[tuple[str, str, dict, bool], ...] = (
         "knn_mincut-residual",
         "HEPNPolicy",
         {"partition": "knn_mincut", "readout": "neighbours", "residual_hierarchy": True},
+        True,
+    ),
+    (
+        "knn_mincut-residual-vectors",
+        "HEPNPolicy",
+        {"partition": "knn_mincut", "readout": "neighbours", "residual_hierarchy": True, "cluster_scalars": False},
         True,
     ),
     ("egnn", "EGNNPolicy", {}, True),

@@ -159,7 +159,7 @@ def _cases(seed: int, n: int):
             if not {"hidden_dim", "message_dim"} <= _policy_params(ALGOS[algo]):  # an MLP (or ESP)
                 section["policy_kwargs"] = {}
             section["policy_kwargs"][key] = value
-            if key == "residual_hierarchy" and value is True:  # valid only with the neighbour readout
+            if (key, value) in (("residual_hierarchy", True), ("cluster_scalars", False)):  # neighbour readout only
                 section["policy_kwargs"]["readout"] = "neighbours"
         else:
             section[key] = value
@@ -337,28 +337,36 @@ def test_resource_limits_fail_fast(tmp_path) -> None:
             load_config(_write(tmp_path, section, "hepn"), "rendezvous", "hepn")
 
 
-def test_residual_hierarchy_goes_with_the_neighbour_readout(tmp_path) -> None:
-    """Every combination of ``residual_hierarchy`` and ``readout`` in a file, for a method that
-    leaves both free and for one that fixes the readout: the residual hierarchy without the
-    neighbour readout is refused at load time in one line naming both keys, the others build."""
+def test_residual_hierarchy_and_cluster_scalars_go_with_the_neighbour_readout(tmp_path) -> None:
+    """Every combination of ``residual_hierarchy``, ``cluster_scalars`` and ``readout`` in a file, for
+    methods that leave them free and for ones that fix the readout: ``residual_hierarchy: true`` or
+    ``cluster_scalars: false`` without the neighbour readout is refused at load time in one line
+    naming both keys, the others build with the settings asked for."""
     rng = random.Random(5)
-    for _ in range(24):
+    for _ in range(32):
         algo = rng.choice(["hepn", "hepn-knn", "hepn-nbr", "hepn-sac"])
         section = yaml.safe_load(yaml.safe_dump(SAC_BASE if ALGOS[algo].off_policy else BASE))
         kwargs = section.setdefault("policy_kwargs", {})
-        if rng.random() < 0.7:
-            kwargs["residual_hierarchy"] = rng.random() < 0.6
+        for key in ("residual_hierarchy", "cluster_scalars"):
+            if rng.random() < 0.6:
+                kwargs[key] = rng.random() < 0.5
         if "readout" not in ALGOS[algo].policy_fixed and rng.random() < 0.7:
             kwargs["readout"] = rng.choice(["eq17", "neighbours"])
         readout = {**kwargs, **ALGOS[algo].policy_fixed}.get("readout", "eq17")
-        if kwargs.get("residual_hierarchy") and readout != "neighbours":
-            with pytest.raises(ConfigError, match="residual_hierarchy needs readout: neighbours") as info:
+        refused = [
+            key for key, needs in (("residual_hierarchy", True), ("cluster_scalars", False)) if kwargs.get(key) is needs
+        ]
+        if refused and readout != "neighbours":
+            with pytest.raises(
+                ConfigError, match=f"{refused[0]}: {str(kwargs[refused[0]]).lower()} needs readout: neighbours"
+            ) as info:
                 load_config(_write(tmp_path, section, algo), "rendezvous", algo)
-            assert "\n" not in str(info.value) and f"{algo}" in str(info.value)
+            assert "\n" not in str(info.value) and f"{algo}" in str(info.value) and "readout" in str(info.value)
         else:
             config = load_config(_write(tmp_path, section, algo), "rendezvous", algo)
             model = build_model(config, seed=0)
-            assert model.policy.residual_hierarchy is bool(kwargs.get("residual_hierarchy", False))
+            assert model.policy.residual_hierarchy is kwargs.get("residual_hierarchy", False)
+            assert model.policy.cluster_scalars is kwargs.get("cluster_scalars", True)
 
 
 def test_a_method_s_own_policy_arguments_cannot_be_overridden(tmp_path) -> None:

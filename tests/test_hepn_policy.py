@@ -53,6 +53,9 @@ HEADS = {
     "eq17": dict(readout="eq17", partition="gaussian"),
     "neighbours": dict(readout="neighbours", partition="knn_mincut"),
     "residual": dict(readout="neighbours", partition="knn_mincut", residual_hierarchy=True),
+    "residual_vectors": dict(
+        readout="neighbours", partition="knn_mincut", residual_hierarchy=True, cluster_scalars=False
+    ),
 }
 
 

@@ -329,7 +329,7 @@ def _hierarchy_parameters(net: HEPN) -> list[torch.nn.Parameter]:
     return [*net.ecm.parameters(), *net.egn_high.parameters()]
 
 
-def _neighbour_hepn(residual: bool, out: str = "action") -> HEPN:
+def _neighbour_hepn(residual: bool, out: str = "action", cluster_scalars: bool = True) -> HEPN:
     """A float64 HEPN with the kNN cut and the neighbour readout, the same parameters up to the
     readout for either ``residual`` (seeded; the residual readout's first layer is initialised
     with another fan-in, and the gates are extra parameters created last)."""
@@ -343,17 +343,20 @@ def _neighbour_hepn(residual: bool, out: str = "action") -> HEPN:
         partition="knn_mincut",
         readout="neighbours",
         residual_hierarchy=residual,
+        cluster_scalars=cluster_scalars,
     ).double()
 
 
+@pytest.mark.parametrize("cluster_scalars", [True, False])
 @pytest.mark.parametrize("out", ["action", "value"])
-def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(out: str) -> None:
+def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(out: str, cluster_scalars: bool) -> None:
     """Gates at 0: the outputs do not depend on the cluster module or the high-level EGN at all
-    (bit for bit, whatever their weights); opened, they do, and the gates get gradients at 0."""
+    (bit for bit, whatever their weights); opened, they do, and the gates get gradients at 0
+    (two gates, or ``g_x`` alone without the cluster scalars)."""
     torch.manual_seed(10)
     X, H, A, mask = random_graph(B, M)
-    net = _neighbour_hepn(residual=True, out=out)
-    assert torch.equal(net.hierarchy_gate, torch.zeros(2, dtype=torch.float64))
+    net = _neighbour_hepn(residual=True, out=out, cluster_scalars=cluster_scalars)
+    assert torch.equal(net.hierarchy_gate, torch.zeros(2 if cluster_scalars else 1, dtype=torch.float64))
     field = "node_action" if out == "action" else "node_value"
     before = getattr(net(X, H, A, mask, readout_nodes=None), field)
     with torch.no_grad():
@@ -369,20 +372,51 @@ def test_residual_hierarchy_starts_as_the_flat_readout_and_opens_by_its_gates(ou
     assert (opened - before).abs().max() > 1e-3
 
 
+@pytest.mark.parametrize("residual", [True, False])
 @pytest.mark.parametrize("out", ["action", "value"])
-def test_residual_readout_starts_with_the_flat_readouts_weight_distribution(out: str) -> None:
+def test_without_cluster_scalars_the_outputs_ignore_the_cluster_features(out: str, residual: bool) -> None:
+    """``cluster_scalars=False``: the outputs do not depend on ``H_map`` (the high-level EGN's last
+    feature update, which feeds nothing but ``H_map``, scrambled: the same outputs bit for bit),
+    but still on the cluster vectors (its coordinate update); with the scalars they depend on both."""
+    torch.manual_seed(12)
+    X, H, A, mask = random_graph(B, M)
+    field = "node_action" if out == "action" else "node_value"
+    for cluster_scalars in (False, True):
+        net = _neighbour_hepn(residual=residual, out=out, cluster_scalars=cluster_scalars)
+        with torch.no_grad():
+            if residual:
+                net.hierarchy_gate.fill_(0.7)
+            net.egn_high.layers[-1].phi_x[-1].weight.normal_(0.0, 0.5)  # cluster vectors that move
+        before = getattr(net(X, H, A, mask, readout_nodes=None), field)
+        with torch.no_grad():
+            for param in net.egn_high.layers[-1].phi_h.parameters():
+                param.normal_(0.0, 2.0)
+        after = getattr(net(X, H, A, mask, readout_nodes=None), field)
+        assert torch.equal(after, before) is not cluster_scalars, cluster_scalars
+        with torch.no_grad():
+            net.egn_high.layers[-1].phi_x[-1].weight.normal_(0.0, 0.5)
+        moved = getattr(net(X, H, A, mask, readout_nodes=None), field)
+        assert (moved - after).abs().max() > 1e-6  # the cluster vectors still enter
+    flat = _neighbour_hepn(residual=residual, out=out, cluster_scalars=False).neighbour_readout.phi_o[0]
+    full = _neighbour_hepn(residual=residual, out=out).neighbour_readout.phi_o[0]
+    assert full.in_features - flat.in_features == HID  # H_map's inputs are gone
+
+
+@pytest.mark.parametrize("cluster_scalars", [True, False])
+@pytest.mark.parametrize("out", ["action", "value"])
+def test_residual_readout_starts_with_the_flat_readouts_weight_distribution(out: str, cluster_scalars: bool) -> None:
     """The closed residual readout is the flat EGN's function, and its first layer is drawn as the
     flat EGN's is, with the fan-in of the live inputs ([Xhat, v] pairs, h, m), not of all inputs
     (the gated cluster pairs and H_map start at 0): a larger fan-in would shrink the live weights."""
     flat = NeighbourReadout(HID, HID, C, C + 1, out=out).phi_o[0]  # the flat EGN's readout (EGNNHead)
-    gated = _neighbour_hepn(residual=True, out=out).neighbour_readout.phi_o[0]
-    plain = _neighbour_hepn(residual=False, out=out).neighbour_readout.phi_o[0]
+    gated = _neighbour_hepn(residual=True, out=out, cluster_scalars=cluster_scalars).neighbour_readout.phi_o[0]
+    plain = _neighbour_hepn(residual=False, out=out, cluster_scalars=cluster_scalars).neighbour_readout.phi_o[0]
     assert gated.in_features == plain.in_features > flat.in_features  # the clusters' inputs are there
     flat_bound = 1 / math.sqrt(flat.in_features)
     for layer, bound in ((gated, flat_bound), (plain, 1 / math.sqrt(plain.in_features))):
-        weights = layer.weight.detach().abs()  # uniform in (-bound, bound), hundreds of draws
-        assert weights.max() <= bound and weights.max() > 0.8 * bound and layer.bias.abs().max() <= bound
-    assert 1 / math.sqrt(plain.in_features) < 0.8 * flat_bound
+        weights = layer.weight.detach().abs()  # uniform in (-bound, bound), over 600 draws: max > 0.97 bound
+        assert weights.max() <= bound and weights.max() > 0.97 * bound and layer.bias.abs().max() <= bound
+    assert 1 / math.sqrt(plain.in_features) < 0.97 * flat_bound
 
 
 def test_residual_hierarchy_partition_loss_trains_the_assignment_head_alone() -> None:
@@ -415,6 +449,8 @@ def test_residual_hierarchy_partition_loss_trains_the_assignment_head_alone() ->
         (dict(residual_hierarchy=True), "residual_hierarchy needs readout='neighbours'"),
         (dict(residual_hierarchy=True, readout="eq17"), "residual_hierarchy needs readout='neighbours'"),
         (dict(residual_hierarchy=1, readout="neighbours"), "residual_hierarchy must be true or false"),
+        (dict(cluster_scalars=False), "cluster_scalars=False needs readout='neighbours'"),
+        (dict(cluster_scalars=0, readout="neighbours"), "cluster_scalars must be true or false"),
         (dict(readout="eq16"), "readout must be one of"),
     ],
 )
@@ -494,6 +530,11 @@ def test_policy_diagnostics_report_the_residual_hierarchy_gates() -> None:
     stats = policy.partition_diagnostics(obs)
     assert (stats["gate_x"], stats["gate_h"]) == (0.25, -1.5)
     assert "gate_x" not in _model(venv, partition="knn_mincut", readout="neighbours").policy.partition_diagnostics(obs)
+    vectors = _model(venv, partition="knn_mincut", readout="neighbours", residual_hierarchy=True, cluster_scalars=False)
+    with torch.no_grad():
+        vectors.policy.actor.network.hierarchy_gate.fill_(0.5)
+    stats = vectors.policy.partition_diagnostics(obs)
+    assert stats["gate_x"] == 0.5 and "gate_h" not in stats  # one gate, the cluster vectors'
 
 
 # ---------------------------------------------------------------- HEPNPolicy with each option

@@ -19,6 +19,7 @@ pursuit_v0:
   hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
   hepn-nbr: {}                    # HEPN with the kNN cut and the flat EGN's neighbour readout (clusters added)
   hepn-res: {}                    # hepn-nbr with the hierarchy as a residual from 0 (gated clusters, detached partition loss)
+  hepn-res-vec: {}                # hepn-res with the cluster vectors alone (no cluster scalars, one gate)
   hepn-task: {}                   # HEPN with the normalised cut on the task's links (agent-pool, agent-prey)
   egnn: {}                        # one EGN layer, HEPN's low level without the hierarchy
   gnn: {}                         # two message-passing layers on raw coordinates

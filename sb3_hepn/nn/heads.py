@@ -142,7 +142,7 @@ class HEPNHead(GraphHead):
           ``coherence_random`` the same for a random partition with the same cluster sizes
           (shuffled with ``seed``); lower than random: spatially coherent clusters;
         - ``gate_x``, ``gate_h``: with ``residual_hierarchy``, the gates of the cluster vectors and
-          scalars (0: the hierarchy does not enter the outputs).
+          scalars (0: the hierarchy does not enter the outputs; ``gate_h`` only with ``cluster_scalars``).
 
         Reads the network up to the assignment only; call it without gradients.
         """
@@ -163,7 +163,7 @@ class HEPNHead(GraphHead):
             coherence_random=spatial_coherence(positions, random_partition_like(labels, generator)),
         )
         if network.hierarchy_gate is not None:
-            stats.update(gate_x=network.hierarchy_gate[0], gate_h=network.hierarchy_gate[1])
+            stats.update(zip(("gate_x", "gate_h"), network.hierarchy_gate))
         return stats
 
     def node_outputs(self, graph: Graph, n_readout: int) -> Tensor:

@@ -36,6 +36,11 @@ where the policy gradient finds the clusters useful, and the partition loss shap
 assignment without reshaping the low-level features the readout relies on. The gates are
 scalars: every symmetry is kept.
 
+``cluster_scalars=False`` (with the neighbour readout) leaves ``H_map`` out of the readout: the
+hierarchy adds only the cluster vectors ``Xhat_map`` (with ``residual_hierarchy``, behind ``g_x``
+alone). Measured on Resource Collection with the teacher, the learned ``g_h`` cost the score
+and ``g_x`` did not (docs/results.md, "The partition options").
+
 Decisions (where the paper leaves room; docs/method.md, "What is reconstructed"):
 
 - the heads are evaluated at node 0 (the ego) only, unless ``readout_nodes`` asks for more
@@ -77,15 +82,19 @@ OUTPUTS = ("action", "value", "q")
 READOUTS = ("eq17", "neighbours")
 
 
-def check_readout(readout: str, residual_hierarchy: bool = False) -> None:
-    """Refuse a readout that is not one of :data:`READOUTS`, or a residual hierarchy without the
-    neighbour readout (Eq. 17's action is the hierarchy's alone: gated to 0 it would be 0), in one line."""
+def check_readout(readout: str, residual_hierarchy: bool = False, cluster_scalars: bool = True) -> None:
+    """Refuse a readout that is not one of :data:`READOUTS`, or a residual hierarchy or a readout
+    without the cluster scalars other than the neighbour readout (Eq. 17's action is the
+    hierarchy's alone: gated to 0 it would be 0; Eq. 16 reads ``H_map``), in one line."""
     if readout not in READOUTS:
         raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
-    if not isinstance(residual_hierarchy, bool):
-        raise ValueError(f"residual_hierarchy must be true or false, got {residual_hierarchy!r}")
+    for name, value in (("residual_hierarchy", residual_hierarchy), ("cluster_scalars", cluster_scalars)):
+        if not isinstance(value, bool):
+            raise ValueError(f"{name} must be true or false, got {value!r}")
     if residual_hierarchy and readout != "neighbours":
         raise ValueError(f"residual_hierarchy needs readout='neighbours', got readout={readout!r}")
+    if not cluster_scalars and readout != "neighbours":
+        raise ValueError(f"cluster_scalars=False needs readout='neighbours', got readout={readout!r}")
 
 
 class ActionModule(nn.Module):
@@ -188,6 +197,9 @@ class HEPN(nn.Module):
         ``readout="neighbours"``): ``Xhat_map`` and ``H_map`` enter the readout times scalar gates
         that start at 0, and the partition loss reads the assignment of the detached low-level
         features (it trains ``phi_p`` alone); see the module docstring
+    :param cluster_scalars: with ``readout="neighbours"``, the remapped cluster scalars ``H_map``
+        enter the readout (True, default) or not (False: the hierarchy adds the cluster vectors
+        ``Xhat_map`` alone, and with ``residual_hierarchy`` one gate ``g_x``)
     """
 
     def __init__(
@@ -210,11 +222,12 @@ class HEPN(nn.Module):
         assignment_temperature: float = 1.0,
         readout: str = "eq17",
         residual_hierarchy: bool = False,
+        cluster_scalars: bool = True,
     ) -> None:
         super().__init__()
         if out not in OUTPUTS:
             raise ValueError(f"out must be one of {OUTPUTS}, got {out!r}")
-        check_readout(readout, residual_hierarchy)
+        check_readout(readout, residual_hierarchy, cluster_scalars)
         check_partition_arguments(partition, partition_k, assignment_temperature)
         self.out, self.sigma, self.beta = out, sigma, beta
         self.partition, self.partition_k = partition, partition_k
@@ -224,7 +237,7 @@ class HEPN(nn.Module):
         self.egn_low = EGN(hidden_dim, n_layers, n_channels, **coord)
         self.ecm = EquivariantClusterModule(hidden_dim, n_clusters, pooling, temperature=float(assignment_temperature))
         self.egn_high = EGN(hidden_dim, n_high_layers, n_channels, **coord)
-        self.readout = readout
+        self.readout, self.cluster_scalars = readout, cluster_scalars
         self.action_module = self.neighbour_readout = self.phi_v = None
         if readout == "neighbours":
             self.neighbour_readout = NeighbourReadout(
@@ -232,7 +245,7 @@ class HEPN(nn.Module):
                 message_dim or hidden_dim,
                 n_channels,
                 2 * n_channels + 1,  # [Xhat, v, Xhat_map]
-                extra_dim=hidden_dim,  # H_map
+                extra_dim=hidden_dim if cluster_scalars else 0,  # H_map
                 out="action" if out == "action" else "value",
                 value_head=out == "value",
                 # residual_hierarchy: [Xhat, v] live, the gated clusters at 0: initialised as the flat EGN's
@@ -244,8 +257,10 @@ class HEPN(nn.Module):
             self.action_module = ActionModule(hidden_dim, n_channels, hidden_dim, out_act=True)
             self.phi_v = nn.Linear(hidden_dim, 1) if out == "value" else None
         self.q_head = QHead(hidden_dim) if out == "q" else None
-        # residual_hierarchy: the gates (g_x, g_h) of the cluster vectors and scalars, from 0
-        self.hierarchy_gate = nn.Parameter(torch.zeros(2)) if residual_hierarchy else None
+        # residual_hierarchy: the gates (g_x, g_h) of the cluster vectors and scalars (g_x alone
+        # without the scalars), from 0
+        n_gates = 2 if cluster_scalars else 1
+        self.hierarchy_gate = nn.Parameter(torch.zeros(n_gates)) if residual_hierarchy else None
 
     def forward(
         self,
@@ -291,10 +306,12 @@ class HEPN(nn.Module):
         sl = slice(0, readout_nodes)
         node_action = node_value = H_out = None
         if self.neighbour_readout is not None:
+            extra = H_map[:, sl] if self.cluster_scalars else None
             if self.hierarchy_gate is not None:  # the clusters enter as a residual, from 0
-                Xhat_map, H_map = self.hierarchy_gate[0] * Xhat_map, self.hierarchy_gate[1] * H_map
+                Xhat_map = self.hierarchy_gate[0] * Xhat_map
+                extra = None if extra is None else self.hierarchy_gate[1] * extra
             basis = torch.cat([Xhat[:, sl], X0[:, sl, 1:2], Xhat_map[:, sl]], 2)
-            y = self.neighbour_readout(XL, HL, A, basis, H_map[:, sl])
+            y = self.neighbour_readout(XL, HL, A, basis, extra)
             node_action, node_value, H_out = (y, None, None) if self.out == "action" else (None, y, y)
         else:
             H_out = self.action_module(Xhat[:, sl], Xhat_map[:, sl], HL[:, sl], H_map[:, sl])

@@ -53,6 +53,7 @@ HEPN_ARGUMENTS = (
     "assignment_temperature",
     "readout",
     "residual_hierarchy",
+    "cluster_scalars",
 )
 
 
@@ -176,6 +177,8 @@ class HEPNPolicy(GraphPolicy):
         of the flat EGN: the cluster vectors and scalars enter the readout times gates that start
         at 0 (the untrained policy is the flat EGN's), and the partition loss trains the
         assignment head alone, on detached low-level features
+    :param cluster_scalars: with ``readout="neighbours"``, whether the remapped cluster scalars
+        ``H_map`` enter the readout (False: the hierarchy adds the cluster vectors alone)
     :param kwargs: the shared graph arguments of :class:`GraphPolicy` (``hidden_dim=64``,
         ``n_layers=1``: EGN layers before the cluster module, ``message_dim=16``, ``use_sin``,
         ``team_critic``) and those of :class:`~sb3_hepn.policies.base.MAPPOPolicy`
@@ -198,12 +201,14 @@ class HEPNPolicy(GraphPolicy):
         assignment_temperature: float = 1.0,
         readout: str = "eq17",
         residual_hierarchy: bool = False,
+        cluster_scalars: bool = True,
         **kwargs: Any,
     ) -> None:
         _check_positive_ints(n_high_layers=n_high_layers, n_clusters=n_clusters)
         check_partition_arguments(partition, partition_k, assignment_temperature)
-        check_readout(readout, residual_hierarchy)
+        check_readout(readout, residual_hierarchy, cluster_scalars)
         self.readout, self.residual_hierarchy = readout, residual_hierarchy
+        self.cluster_scalars = cluster_scalars
         self.n_high_layers, self.n_clusters, self.pooling = n_high_layers, n_clusters, pooling
         self.sigma, self.beta, self.coord_hidden_dim = sigma, beta, coord_hidden_dim
         self.partition, self.partition_k = partition, partition_k

@@ -122,6 +122,17 @@ ALGOS: dict[str, AlgoSpec] = {
         policy_fixed={"partition": "knn_mincut", "readout": "neighbours", "residual_hierarchy": True},
         description="hepn-nbr with the hierarchy as a residual from 0 (gated clusters, detached partition loss)",
     ),
+    "hepn-res-vec": AlgoSpec(
+        HEPNPPO,
+        "HEPNPolicy",
+        policy_fixed={
+            "partition": "knn_mincut",
+            "readout": "neighbours",
+            "residual_hierarchy": True,
+            "cluster_scalars": False,
+        },
+        description="hepn-res with the cluster vectors alone (no cluster scalars in the readout, one gate)",
+    ),
     "hepn": AlgoSpec(HEPNPPO, "HEPNPolicy", description="HEPN actor and critic, partition loss"),
     # off-policy: HEPNSAC (whole-team replay, the radially squashed Gaussian, twin team Q critics)
     "mlp-sac": AlgoSpec(HEPNSAC, "MlpPolicy", description="SAC with an MLP actor and MLP Q critics (not equivariant)"),

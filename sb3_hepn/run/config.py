@@ -650,14 +650,16 @@ def _check_optimizer(policy_kwargs: dict[str, Any], default: type | None, at: _W
 
 
 def _check_residual_hierarchy(policy_kwargs: dict[str, Any], at: _Where) -> None:
-    """``residual_hierarchy: true`` gates what the hierarchy adds to the neighbour readout: it needs
-    ``readout: neighbours`` (the method's or the file's)."""
+    """``residual_hierarchy: true`` gates what the hierarchy adds to the neighbour readout, and
+    ``cluster_scalars: false`` leaves ``H_map`` out of it: both need ``readout: neighbours`` (the
+    method's or the file's)."""
     readout = policy_kwargs.get("readout", "eq17")
-    if policy_kwargs.get("residual_hierarchy") and readout != "neighbours":
-        raise ConfigError(
-            f"{at.any_of('policy_kwargs.residual_hierarchy', 'policy_kwargs.readout')}: residual_hierarchy "
-            f"needs readout: neighbours, got readout {short_repr(readout)}"
-        )
+    for key, needs in (("residual_hierarchy", True), ("cluster_scalars", False)):
+        if key in policy_kwargs and policy_kwargs[key] is needs and readout != "neighbours":
+            raise ConfigError(
+                f"{at.any_of(f'policy_kwargs.{key}', 'policy_kwargs.readout')}: {key}: "
+                f"{str(needs).lower()} needs readout: neighbours, got readout {short_repr(readout)}"
+            )
 
 
 def _check_expert(task: str, env: Any, algo_kwargs: dict[str, Any], at: _Where) -> None:

@@ -244,6 +244,7 @@ POLICY_FIELDS: dict[str, Field] = {
     "assignment_temperature": _positive(1e6),
     "readout": Field("choice", choices=READOUTS),
     "residual_hierarchy": Field("bool"),
+    "cluster_scalars": Field("bool"),
     "pooling": Field("choice", choices=("mean", "sum")),
     "sigma": _positive(1e6),
     "beta": _nonnegative(1e6),

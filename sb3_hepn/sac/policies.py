@@ -364,6 +364,7 @@ class HEPNSACPolicy(TeamSACPolicy):
     :param readout: HEPN: ``"eq17"`` or ``"neighbours"`` (:data:`~sb3_hepn.nn.hepn.READOUTS`)
     :param residual_hierarchy: HEPN, with ``readout="neighbours"``: the hierarchy as a residual
         branch from 0 (:class:`~sb3_hepn.nn.hepn.HEPN`)
+    :param cluster_scalars: HEPN, with ``readout="neighbours"``: whether ``H_map`` enters the readout
     :param use_sin: the actor also reads ``sin(theta)`` (then only SO(2)-equivariant)
     :param kwargs: the arguments of :class:`TeamSACPolicy` (``log_std_init``, ``n_critics``, ...)
     """
@@ -392,6 +393,7 @@ class HEPNSACPolicy(TeamSACPolicy):
         assignment_temperature: float = 1.0,
         readout: str = "eq17",
         residual_hierarchy: bool = False,
+        cluster_scalars: bool = True,
         use_sin: bool = False,
         **kwargs: Any,
     ) -> None:
@@ -413,14 +415,14 @@ class HEPNSACPolicy(TeamSACPolicy):
         if message_dim is not None:
             _check_positive_ints(message_dim=message_dim)
         check_partition_arguments(partition, partition_k, assignment_temperature)
-        check_readout(readout, residual_hierarchy)
+        check_readout(readout, residual_hierarchy, cluster_scalars)
         self.network, self.q_form = network, q_form
         self.hidden_dim, self.n_layers, self.message_dim = hidden_dim, n_layers, message_dim
         self.coord_hidden_dim, self.n_high_layers, self.n_clusters = coord_hidden_dim, n_high_layers, n_clusters
         self.pooling, self.sigma, self.beta = pooling, sigma, beta
         self.partition, self.partition_k = partition, partition_k
         self.assignment_temperature, self.readout = float(assignment_temperature), readout
-        self.residual_hierarchy = residual_hierarchy
+        self.residual_hierarchy, self.cluster_scalars = residual_hierarchy, cluster_scalars
         self.use_sin = bool(use_sin)
         super().__init__(observation_space, action_space, lr_schedule, layout=layout, **kwargs)
 
