@@ -117,20 +117,43 @@ class ResourceCollectionEnv(SwarmEnv):
         )
         return positions, np.zeros_like(positions)
 
-    def reward_terms(self) -> tuple[float, int, np.ndarray]:
-        """``(sum_i min_r d_ir, C, n_r)`` at the current state."""
-        return resource_terms(
-            self.agent_positions, self.pool_positions, self.obstacle_positions, self.pool_radius, self.collision_radius
-        )
+    def reward_terms(self, agent_positions: np.ndarray | None = None) -> tuple[float, int, np.ndarray]:
+        """``(sum_i min_r d_ir, C, n_r)`` at the current state, or with the agents at
+        ``agent_positions`` (``(N', 2)``, any number of agents) and the pools and obstacles where they are."""
+        agents = self.agent_positions if agent_positions is None else agent_positions
+        pools, obstacles = self.pool_positions, self.obstacle_positions
+        return resource_terms(agents, pools, obstacles, self.pool_radius, self.collision_radius)
 
     @staticmethod
     def _imbalance(counts: np.ndarray) -> float:
         """``sum_r |n_r - n_bar|`` from the per-pool counts ``n_r``."""
         return float(np.abs(counts - counts.mean()).sum())
 
-    def _reward(self, action: np.ndarray) -> float:
-        nearest, collisions, counts = self.reward_terms()
+    def team_reward(self, agent_positions: np.ndarray | None = None) -> float:
+        """``R`` at the current state, or with the agents at ``agent_positions`` (see :meth:`reward_terms`)."""
+        nearest, collisions, counts = self.reward_terms(agent_positions)
         return -nearest - self.collision_penalty * collisions - self.balance_penalty * self._imbalance(counts)
+
+    def _reward(self, action: np.ndarray) -> float:
+        return self.team_reward()
+
+    def difference_rewards(self) -> np.ndarray:
+        """Each agent's difference reward at the current state, in ``possible_agents`` order::
+
+            D_i = R(z) - R(z without agent i)
+
+        the team reward minus the one the same state would give without agent ``i`` (its distance
+        to its pool, its collisions, and what it adds to or takes from the pools' imbalance, with
+        ``n_bar`` over the other agents). Not a reward of the task: a learner may train each agent
+        on its ``D_i`` (``make_vec_env(..., reward_credit="difference")``), which moves with that
+        agent's own actions where ``R`` moves with everyone's. Invariant under rotations,
+        reflections and translations of the whole state; permuting the agents permutes it.
+
+        :return: ``(N,)`` float64
+        """
+        team = self.team_reward()
+        without = ~np.eye(self.n_agents, dtype=bool)  # row i: every agent but i
+        return np.array([team - self.team_reward(self.agent_positions[keep]) for keep in without])
 
     def step_metrics(self) -> dict[str, float]:
         """``balance`` (``sum_r |n_r - n_bar|``), ``collisions`` (``C``) and ``pool_distance``

@@ -17,6 +17,7 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "CentralisedCriticWrapper": "sb3_hepn.common.wrappers",
+    "DifferenceRewardWrapper": "sb3_hepn.common.wrappers",
     "make_vec_env": "sb3_hepn.common.vec_env",
     "SwarmVecEnv": "sb3_hepn.common.vec_env",
     "ValueNorm": "sb3_hepn.policies.value_norm",

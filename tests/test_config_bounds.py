@@ -276,7 +276,7 @@ def test_config_error_and_short_repr_are_bounded() -> None:
 NUMERIC = sorted(
     [("algo", k, f) for k, f in ALGO_FIELDS.items() if f.kind in ("int", "float", "schedule")]
     + [("sac", k, f) for k, f in SAC_FIELDS.items() if f.kind in ("int", "count", "float", "schedule", "auto")]
-    + [("zoo", k, f) for k, f in ZOO_FIELDS.items()]
+    + [("zoo", k, f) for k, f in ZOO_FIELDS.items() if f.kind in ("int", "count")]
     + [("policy", k, f) for k, f in POLICY_FIELDS.items() if f.kind in ("int", "float")],
     key=lambda item: item[1],
 )

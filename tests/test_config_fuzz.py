@@ -141,10 +141,11 @@ def _cases(seed: int, n: int):
     rng = random.Random(seed)
     # expert and imitation_coef are valid only together: tests/test_expert_guidance.py generates those
     paired = ("partition_coef", "expert", "imitation_coef")
+    # reward_credit's valid values depend on the task: tests/test_reward_credit.py generates those
     fields = (
         [("algo", k, f, False) for k, f in ALGO_FIELDS.items() if k not in paired]
         + [("algo", k, f, True) for k, f in SAC_FIELDS.items() if k != "partition_coef"]
-        + [("zoo", k, f, off) for k, f in ZOO_FIELDS.items() for off in (False, True)]
+        + [("zoo", k, f, off) for k, f in ZOO_FIELDS.items() if k != "reward_credit" for off in (False, True)]
         + [("policy", k, f, False) for k, f in POLICY_FIELDS.items() if _settable(k, False)]
         + [("policy", k, f, True) for k, f in SAC_POLICY_FIELDS.items() if _settable(k, True)]
     )

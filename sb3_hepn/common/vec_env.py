@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvO
 from envs import REGISTRY, make_parallel_env
 from envs.declared import DeclaredEnv
 from envs.layout import DeclaredLayout, ObservationLayout
-from sb3_hepn.common.wrappers import CentralisedCriticWrapper
+from sb3_hepn.common.wrappers import REWARD_CREDITS, CentralisedCriticWrapper, DifferenceRewardWrapper
 
 
 def _holder_of(env: ParallelEnv, name: str) -> ParallelEnv:
@@ -45,10 +45,12 @@ class SwarmVecEnv(VecEnv):
     the same step (our tasks never remove agents), and the copy then resets itself.
 
     Team statistics: when a copy's episode ends, the info of its first row (agent 0) gets
-    ``info["episode"] = {"r": team return, "l": length, "t": seconds}``, where the team
-    return is the sum over steps of the mean reward of the copy's agents (for our shared
-    team rewards, the sum of ``R``). SB3 logs this as ``rollout/ep_rew_mean``. Don't wrap
-    this env in ``VecMonitor``: that would count each agent as an episode.
+    ``info["episode"] = {"r": team return, "l": length, "t": seconds}``, where the team return
+    is the sum over steps of the mean reward of the copy's agents (for our shared team rewards,
+    the sum of ``R``), or of their infos' ``team_reward`` where the env gives each agent another
+    reward (:class:`~sb3_hepn.common.wrappers.DifferenceRewardWrapper`). SB3 logs this as
+    ``rollout/ep_rew_mean``. Don't wrap this env in ``VecMonitor``: that would count each agent
+    as an episode.
 
     :param par_env: the ``ParallelEnv`` to copy (copies are made with cloudpickle)
     :param n_copies: number of copies
@@ -105,7 +107,9 @@ class SwarmVecEnv(VecEnv):
         truncations = np.asarray(truncations, dtype=bool)
         dones = terminations | truncations
         infos = [dict(info) for info in raw_infos]
-        team_reward = np.asarray(rewards, dtype=np.float64).reshape(self.n_copies, self.n_agents).mean(axis=1)
+        # the team's reward: the agents' mean reward, or the team reward beside each agent's own
+        shared = [info.get("team_reward", reward) for info, reward in zip(infos, rewards)]
+        team_reward = np.asarray(shared, dtype=np.float64).reshape(self.n_copies, self.n_agents).mean(axis=1)
         self._team_return += team_reward
         self._team_length += 1
         for row in np.flatnonzero(dones):
@@ -178,6 +182,7 @@ def make_vec_env(
     num_cpus: int = 0,
     layout: DeclaredLayout | None = None,
     action: Any = "velocity",
+    reward_credit: str = "team",
 ) -> SwarmVecEnv:
     """Build the SB3 ``VecEnv`` of ``n_envs`` copies of a swarm task.
 
@@ -192,7 +197,12 @@ def make_vec_env(
     :param layout: the :class:`~envs.layout.DeclaredLayout` of an outside env's observations: the env
         is wrapped in :class:`~envs.declared.DeclaredEnv` (``None``: the env is a swarm env already)
     :param action: with ``layout``, the action adapter (``"velocity"``, ``"mpe"`` or an instance)
+    :param reward_credit: what each agent's row is rewarded with (:data:`~sb3_hepn.common.wrappers.REWARD_CREDITS`):
+        ``"team"``, the task's team reward, or ``"difference"``, its difference reward
+        (:class:`~sb3_hepn.common.wrappers.DifferenceRewardWrapper`; the team return is still recorded)
     """
+    if reward_credit not in REWARD_CREDITS:
+        raise ValueError(f"reward_credit must be one of {REWARD_CREDITS}, got {reward_credit!r}")
     env_kwargs = dict(env_kwargs or {})
     if isinstance(task, str):
         if task not in REGISTRY:
@@ -208,6 +218,8 @@ def make_vec_env(
         )
     if layout is not None:
         par_env = DeclaredEnv(par_env, layout, action)
+    if reward_credit == "difference":
+        par_env = DifferenceRewardWrapper(par_env)
     if centralised_critic:
         par_env = CentralisedCriticWrapper(par_env)
     venv = SwarmVecEnv(par_env, n_envs, num_cpus=num_cpus)

@@ -1,4 +1,5 @@
-"""Centralised critic: every agent's observation also carries the global state."""
+"""The learner's env wrappers: the centralised critic's global state on every agent's row, and
+how each agent is credited for the team's reward."""
 
 from __future__ import annotations
 
@@ -75,3 +76,44 @@ class CentralisedCriticWrapper(ForwardsAgents, BaseParallelWrapper):
     def step(self, actions: dict[str, np.ndarray]):
         obs, rewards, terminations, truncations, infos = self.env.step(actions)
         return self._with_global(obs), rewards, terminations, truncations, infos
+
+
+#: how the learner credits each agent (:func:`~sb3_hepn.make_vec_env`'s ``reward_credit``): every
+#: agent gets the team reward (the task's own), or its difference reward (:class:`DifferenceRewardWrapper`)
+REWARD_CREDITS = ("team", "difference")
+
+
+class DifferenceRewardWrapper(ForwardsAgents, BaseParallelWrapper):
+    """Each agent's reward is its difference reward ``D_i = R(z) - R(z without agent i)``, and the
+    team reward ``R`` goes to ``infos[agent]["team_reward"]``.
+
+    The team reward moves with every agent's actions, so in a team of N one agent's advantage is
+    mostly the others' noise; ``D_i`` moves with its own (Wolpert and Tumer's difference rewards).
+    The task, its reward and its scores stay the team's: :class:`~sb3_hepn.common.vec_env.SwarmVecEnv`
+    records the team return of each episode from ``team_reward``, and evaluation plays the task
+    itself. The env must provide ``difference_rewards()`` (``(N,)`` in ``possible_agents`` order,
+    as :meth:`envs.resource_collection_v0.ResourceCollectionEnv.difference_rewards` does), and its
+    agents must all share one team reward.
+
+    :param env: a swarm ``ParallelEnv``
+    """
+
+    def __init__(self, env) -> None:
+        super().__init__(env)
+        if not callable(getattr(env.unwrapped, "difference_rewards", None)):
+            raise ValueError(
+                f"env: {type(env.unwrapped).__name__} has no difference_rewards(), so reward_credit "
+                "'difference' is not defined for it; use reward_credit 'team'"
+            )
+        self.possible_agents = env.possible_agents
+
+    def step(self, actions: dict[str, np.ndarray]):
+        obs, rewards, terminations, truncations, infos = self.env.step(actions)
+        team = set(rewards.values())
+        if len(team) > 1:
+            raise RuntimeError(f"difference rewards need one team reward shared by every agent, got {sorted(team)}")
+        credit = dict(zip(self.possible_agents, self.env.unwrapped.difference_rewards().tolist()))
+        for agent in rewards:
+            infos[agent] = {**infos[agent], "team_reward": rewards[agent]}
+            rewards[agent] = credit[agent]
+        return obs, rewards, terminations, truncations, infos

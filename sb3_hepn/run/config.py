@@ -87,7 +87,17 @@ ENV_LIMITS: dict[str, tuple[int, str]] = {
 #: the shipped configs, one ``<task>.yml`` per task (package data; the repository's ``zoo_configs/``)
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "zoo_configs"
 #: RL Zoo keys that are not constructor arguments of the algorithm
-ZOO_KEYS = ("n_timesteps", "policy", "n_envs", "normalize", "policy_kwargs", "env_kwargs", "env_wrapper", "callback")
+ZOO_KEYS = (
+    "n_timesteps",
+    "policy",
+    "n_envs",
+    "reward_credit",
+    "normalize",
+    "policy_kwargs",
+    "env_kwargs",
+    "env_wrapper",
+    "callback",
+)
 #: named sets of settings that win over a config file's (and lose to the command line's overrides)
 PRESETS: dict[str, dict[str, Any]] = {
     # the supplement's Table 1 (MAPPO/HARL) for the trainer: what HEPNPPO's own defaults are
@@ -171,6 +181,8 @@ class RunConfig:
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     algo_kwargs: dict[str, Any] = field(default_factory=dict)
+    #: what each agent's row is rewarded with (``make_vec_env``'s ``reward_credit``)
+    reward_credit: str = "team"
 
     def to_yaml_dict(self) -> dict[str, Any]:
         """The resolved config in the same schema (schedules written back as ``lin_<x>``)."""
@@ -178,6 +190,7 @@ class RunConfig:
             "n_timesteps": self.n_timesteps,
             "policy": self.policy,
             "n_envs": self.n_envs,
+            "reward_credit": self.reward_credit,
             "env_kwargs": dict(self.env_kwargs),
             "policy_kwargs": dict(self.policy_kwargs),
         }
@@ -560,6 +573,9 @@ def validate_section(
     env_kwargs = env_numbers(task, env_kwargs)
     sources = {key: at.parent(f"env_kwargs.{key}") for key in env_kwargs if f"env_kwargs.{key}" in at.origins}
     env = validate_env_kwargs(task, env_kwargs, f"{where}.env_kwargs", sources)
+    reward_credit = _checked(ZOO_FIELDS["reward_credit"], section.get("reward_credit", "team"), at.key("reward_credit"))
+    if reward_credit == "difference" and not callable(getattr(env, "difference_rewards", None)):
+        raise ConfigError(f"{at.key('reward_credit')}: {task} defines no difference rewards; use team")
 
     policy_kwargs = section.get("policy_kwargs") or {}
     if not isinstance(policy_kwargs, dict):
@@ -603,7 +619,9 @@ def validate_section(
     _check_expert(task, env, algo_kwargs, at)
     buffer = "buffer_size" if spec.off_policy else "n_steps"
     _check_resources(env, n_envs, algo_kwargs.get(buffer, algo_params[buffer].default), at, spec.off_policy)
-    return RunConfig(task, algo, env_id(task), n_timesteps, policy, n_envs, env_kwargs, policy_kwargs, algo_kwargs)
+    return RunConfig(
+        task, algo, env_id(task), n_timesteps, policy, n_envs, env_kwargs, policy_kwargs, algo_kwargs, reward_credit
+    )
 
 
 def _check_policy(policy: Any, algo: str, label: str) -> str:

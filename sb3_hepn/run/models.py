@@ -44,12 +44,24 @@ MAX_DATA_BYTES = 16_000_000
 MAX_EXPANSION = 20
 
 
+def training_vec_env(config: RunConfig, seed: int):
+    """The VecEnv a config trains on: its task, copies and env arguments, the method's rows, the
+    config's reward credit; copy ``k`` seeded with ``seed + k``."""
+    spec = ALGOS[config.algo]
+    return make_vec_env(
+        config.task,
+        config.n_envs,
+        config.env_kwargs,
+        seed=seed,
+        centralised_critic=spec.centralised_critic,
+        reward_credit=config.reward_credit,
+    )
+
+
 def build_model(config: RunConfig, seed: int, tensorboard_log: str | None = None, verbose: int = 0):
     """The model a config describes, on a fresh VecEnv (trusted code: nothing unpickled)."""
     spec = ALGOS[config.algo]
-    venv = make_vec_env(
-        config.task, config.n_envs, config.env_kwargs, seed=seed, centralised_critic=spec.centralised_critic
-    )
+    venv = training_vec_env(config, seed)
     policy_kwargs = dict(config.policy_kwargs, **spec.policy_fixed)
     if spec.takes_layout:
         policy_kwargs["layout"] = venv.layout
@@ -520,9 +532,7 @@ def resume_model(ckpt_dir: Path, config: RunConfig, seed: int, **kwargs: Any) ->
                 "refusing to unpickle it: remove it to resume from an older checkpoint"
             )
         # fresh episodes after a resume, not a replay of the first ones
-        venv = make_vec_env(
-            config.task, config.n_envs, config.env_kwargs, seed=seed + steps, centralised_critic=spec.centralised_critic
-        )
+        venv = training_vec_env(config, seed + steps)
         try:
             model = _load_unchecked(path, algorithm, env=venv, **kwargs)
         except ConfigError as exc:

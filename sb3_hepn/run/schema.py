@@ -29,6 +29,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 from envs.scripted import EXPERTS
+from sb3_hepn.common.wrappers import REWARD_CREDITS
 from sb3_hepn.nn.hepn import READOUTS
 from sb3_hepn.nn.hierarchy import PARTITIONS
 from sb3_hepn.policies.base import ACTION_SQUASHES
@@ -166,6 +167,7 @@ def _width(optional: bool = False) -> Field:
 ZOO_FIELDS: dict[str, Field] = {
     "n_timesteps": Field("count", 1, 1e12),
     "n_envs": Field("int", 1, 1024),
+    "reward_credit": Field("choice", choices=REWARD_CREDITS),
 }
 
 #: ``HEPNPPO``'s constructor arguments that a config may set
