@@ -413,6 +413,33 @@ def test_malformed_run_configs_are_one_line_config_errors(run, observations, mar
     assert seen["refused"] > 100 and seen["loaded"] > 10, seen
 
 
+def test_a_section_that_would_build_another_env_is_refused_by_the_safe_loader(run, tmp_path):
+    """The zip's identity names the run's ``env_kwargs``; a section whose own ``env_kwargs`` differ
+    (removed, another team size or range, one more key) would rebuild the model for another env:
+    the safe loader refuses it in one line, whatever the difference, and loads the run unchanged."""
+    rng = np.random.default_rng(4)
+    case = tmp_path / "run"
+    shutil.copytree(run, case)
+    tree = yaml.safe_load((run / "config.yml").read_text())
+    for _ in range(12):
+        changed = yaml.safe_load(yaml.safe_dump(tree))
+        section = changed["config"]["rendezvous_v0"]["hepn"]
+        kind = rng.integers(3)
+        if kind == 0:
+            del section["env_kwargs"]
+        elif kind == 1:
+            section["env_kwargs"]["n_agents"] = int(rng.integers(4, 9))
+        else:
+            section["env_kwargs"]["visual_range"] = float(rng.uniform(0.5, 3.0))
+        (case / "config.yml").write_text(yaml.safe_dump(changed))
+        with pytest.raises(ConfigError, match="section's env_kwargs .* are not the run's env_kwargs") as info:
+            load_model(case / "model.zip", safe=True)
+        assert "\n" not in str(info.value) and str(case) in str(info.value)
+    (case / "config.yml").write_text(yaml.safe_dump(tree))
+    model, _ = load_model(case / "model.zip", safe=True)
+    assert model.observation_space.shape == load_model(run / "model.zip", safe=True)[0].observation_space.shape
+
+
 # ---------------------------------------------------------------------- the CLI
 def test_the_cli_refuses_malformed_files_with_exit_2_and_one_line(run, members, marker, tmp_path, capsys):
     mutations = _Mutations(members, marker, seed=99)

@@ -104,9 +104,14 @@ def load_model(model_path: str | Path, safe: bool = False, device: str = "cpu") 
     if not safe:
         return load_trusted_zip(model_path, ALGOS[algo].algorithm, device=device), run
     with config_errors(where, "cannot build the model it describes"):
-        model = build_model(
-            validate_section(_run_section(run, where), task, algo, str(where)), seed=int(run.get("seed", 0))
-        )
+        config = validate_section(_run_section(run, where), task, algo, str(where))
+        # the zip's identity was checked against the run's env_kwargs: the section must build that env
+        if json.loads(json.dumps(config.env_kwargs)) != json.loads(json.dumps(run.get("env_kwargs") or {})):
+            raise ConfigError(
+                f"{where}: its section's env_kwargs {config.env_kwargs} are not the run's env_kwargs "
+                f"{run.get('env_kwargs') or {}}: the model would be rebuilt for another env"
+            )
+        model = build_model(config, seed=int(run.get("seed", 0)))
     set_parameters_safely(model, model_path, device=device)
     return model, run
 
