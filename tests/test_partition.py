@@ -34,6 +34,7 @@ from sb3_hepn.nn.hierarchy import (
 )
 from sb3_hepn.nn.readout import NeighbourReadout
 from sb3_hepn.policies import HEPNPolicy
+from sb3_hepn.ppo.ppo import DIAGNOSTIC_ROWS
 from tests.helpers import random_orthogonal, rotate, scramble_coord_weights
 from tests.test_hepn_policy import _model, _rows
 from tests.test_nn import fill_absent_with_garbage, permute_nodes, random_graph
@@ -593,7 +594,7 @@ def test_a_model_with_each_option_trains_logs_and_round_trips(partition: str, tm
     loaded.learn(8 * venv.num_envs, reset_num_timesteps=False)
 
 
-def test_the_update_log_reads_at_most_1024_rows_spread_over_the_rollout() -> None:
+def test_the_update_log_reads_at_most_diagnostic_rows_spread_over_the_rollout() -> None:
     venv, _ = _rows("pursuit")
     model = _model(venv)
     model.learn(8 * venv.num_envs)
@@ -608,7 +609,7 @@ def test_the_update_log_reads_at_most_1024_rows_spread_over_the_rollout() -> Non
 
     model.policy.partition_diagnostics = spy
     model._log_update({}, [0.0], 0.2, None)
-    assert seen == [(torch.Size([1024, buffer.observations.shape[-1]]), False)]
+    assert seen == [(torch.Size([DIAGNOSTIC_ROWS, buffer.observations.shape[-1]]), False)]
     rows = buffer.observations.reshape(-1, buffer.observations.shape[-1])
     model.policy.partition_diagnostics = lambda obs: seen.append(obs) or {}
     model._log_update({}, [0.0], 0.2, None)

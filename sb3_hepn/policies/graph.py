@@ -239,7 +239,7 @@ class HEPNPolicy(GraphPolicy):
         ``partition``, the assignment's entropy, the clusters used, and the spatial coherence
         against a random partition of the same sizes), as floats.
 
-        :param obs: observation rows (a sample: ``HEPNPPO`` logs at most 1,024 per update)
+        :param obs: observation rows (a sample: ``HEPNPPO`` logs at most 256 per update)
         :param seed: seed of the random partition
         """
         with th.no_grad():

@@ -36,6 +36,9 @@ from sb3_hepn.ppo.losses import LossWeights, mappo_losses
 from sb3_hepn.ppo.policies import POLICY_ALIASES
 
 SelfHEPNPPO = TypeVar("SelfHEPNPPO", bound="HEPNPPO")
+#: rollout rows the update log reads the partition diagnostics on (a few hundred ego graphs pool
+#: enough pairs for the coherence score; each row costs a forward pass of the low-level EGN)
+DIAGNOSTIC_ROWS = 256
 
 
 class HEPNPPO(OnPolicyAlgorithm):
@@ -534,7 +537,7 @@ class HEPNPPO(OnPolicyAlgorithm):
         """Log an update: each loss's mean over minibatches (``loss``: the last, ``approx_kl``:
         the last epoch's mean, as SB3 does), the state of the critic and the schedules, and for
         a policy with ``partition_diagnostics`` (HEPN) what its assignment learned, on at most
-        1,024 rows of the rollout spread over the buffer (``train/partition/<name>``)."""
+        :data:`DIAGNOSTIC_ROWS` rows of the rollout spread over the buffer (``train/partition/<name>``)."""
         for name, values in logs.items():
             value = {"loss": values[-1], "approx_kl": np.mean(last_kls)}.get(name, np.mean(values))
             self.logger.record(f"train/{name}", value)
@@ -542,7 +545,7 @@ class HEPNPPO(OnPolicyAlgorithm):
         diagnostics = getattr(self.policy, "partition_diagnostics", None)
         if diagnostics is not None:
             rows = buffer.observations.reshape(-1, buffer.observations.shape[-1])
-            rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), 1024)).round().astype(int)]
+            rows = rows[np.linspace(0, len(rows) - 1, min(len(rows), DIAGNOSTIC_ROWS)).round().astype(int)]
             with th.no_grad():
                 for name, value in diagnostics(th.as_tensor(rows, device=self.device)).items():
                     self.logger.record(f"train/partition/{name}", value)
