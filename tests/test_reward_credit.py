@@ -170,3 +170,40 @@ def test_reward_credit_in_a_config_is_accepted_or_refused_in_one_line(tmp_path) 
         if algo != "hepn-sac":  # (its replay buffer is large to allocate; the VecEnv is built the same way)
             venv = build_model(config, seed=0).get_env()
             assert (DifferenceRewardWrapper in _wrappers(venv.venv.vec_envs[0].par_env)) is (value == "difference")
+
+
+@pytest.mark.parametrize("algorithm", ["ppo", "sac"])
+def test_both_trainers_store_each_agent_s_difference_reward(algorithm) -> None:
+    """HEPNPPO's rollout buffer and HEPNSAC's team replay buffer keep every row's own reward
+    (its agent's ``D_i``), not the team's, while the logged episode return is the team's."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_hepn import HEPNPPO, HEPNSAC
+
+    venv = make_vec_env("resource_collection", 2, dict(n_agents=4, max_cycles=10), seed=0, reward_credit="difference")
+    seen: dict[str, list] = {"rewards": [], "team": [], "episodes": []}
+
+    class Record(BaseCallback):
+        def _on_step(self) -> bool:
+            seen["rewards"].append(np.array(self.locals["rewards"], dtype=np.float32))
+            seen["team"].append([info["team_reward"] for info in self.locals["infos"]])
+            seen["episodes"] += [info["episode"]["r"] for info in self.locals["infos"] if "episode" in info]
+            return True
+
+    if algorithm == "ppo":
+        model = HEPNPPO("MlpPolicy", venv, n_steps=12, seed=0)
+        model.learn(12 * venv.num_envs, callback=Record())
+        stored = model.rollout_buffer.rewards  # (steps, rows)
+    else:
+        model = HEPNSAC("MlpPolicy", venv, learning_starts=1000, batch_size=8, seed=0)
+        model.learn(12 * venv.num_envs, callback=Record())
+        stored = model.replay_buffer.rewards[: model.replay_buffer.pos].reshape(12, -1)
+    keep = np.arange(12) != 9  # PPO adds gamma V(final observation) at the time limit (step 10)
+    np.testing.assert_array_equal(stored[keep], np.stack(seen["rewards"])[keep])
+    team = np.asarray(seen["team"])
+    by_copy = team.reshape(12, 2, 4)
+    assert np.all(by_copy == by_copy[..., :1])  # one team reward per copy and step
+    assert not np.allclose(stored, team)  # each agent's credit, not the team reward
+    assert len(seen["episodes"]) == 2  # one team episode per copy, its return the team's
+    per_copy = by_copy[:10, :, 0].sum(axis=0)  # the first episode: 10 steps
+    np.testing.assert_allclose(sorted(seen["episodes"]), sorted(per_copy), rtol=1e-6)
