@@ -38,8 +38,7 @@ scalars: every symmetry is kept.
 
 ``cluster_scalars=False`` (with the neighbour readout) leaves ``H_map`` out of the readout: the
 hierarchy adds only the cluster vectors ``Xhat_map`` (with ``residual_hierarchy``, behind ``g_x``
-alone). Measured on Resource Collection with the teacher, the learned ``g_h`` cost the score
-and ``g_x`` did not (docs/results.md, "The partition options").
+alone). What it scores against the other readouts: docs/results.md, "The partition options".
 
 Decisions (where the paper leaves room; docs/method.md, "What is reconstructed"):
 
