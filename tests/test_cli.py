@@ -361,7 +361,7 @@ def test_shipped_configs_are_valid():
     from sb3_hepn.run.config import ConfigError, default_config, load_config
     from sb3_hepn.run.models import build_model
 
-    guided, off_policy = [], []
+    credited, off_policy = [], []
     for task in REGISTRY:
         for algo in ALGOS:
             config = load_config(default_config(task), task, algo)
@@ -381,17 +381,19 @@ def test_shipped_configs_are_valid():
                 with pytest.raises(ConfigError, match="--preset table1: .*sb3-ppo trains with PPO"):
                     load_config(default_config(task), task, algo, preset="table1")
                 continue
-            if model.expert is not None:  # an expert-guided section: its own recipe; reward_only undoes it
-                assert model.imitation_coef(1.0) > 0 and model.expert.n_agents == config.env_kwargs["n_agents"]
-                guided.append((task, algo))
-                model = build_model(load_config(default_config(task), task, algo, preset="reward_only"), seed=0)
-                assert model.expert is None and model.ent_coef == 0.01 and model.policy.log_std.item() == -0.5
+            assert model.expert is None  # every shipped section learns from the reward; --preset teacher guides
+            if config.reward_credit != "team":  # a credit recipe: its own settings; reward_only undoes them
+                assert config.reward_credit == "difference" and model.partition_coef == 0.0
+                credited.append((task, algo))
+                config = load_config(default_config(task), task, algo, preset="reward_only")
+                model = build_model(config, seed=0)
+                assert config.reward_credit == "team" and model.ent_coef == 0.01 and model.policy.log_std.item() == -0.5
             # Table 1 where a section states nothing else, but four times as many updates (n_steps 50)
             assert (model.n_steps, model.n_epochs, model.batch_size, model.gamma) == (50, 5, None, 0.99)
             assert model.lr_schedule(1.0) == model.critic_lr_schedule(1.0) == 5e-4
             assert load_config(default_config(task), task, algo, preset="table1").algo_kwargs["n_steps"] == 200
             assert model.partition_coef == (0.0 if algo == "hepn-nopart" else 1.0)
-    assert guided == [("resource_collection", "hepn")]
+    assert credited == [("resource_collection", "hepn")]
     assert off_policy == ["mlp-sac", "egnn-sac", "hepn-sac-norm", "hepn-sac"] * len(REGISTRY)
 
 

@@ -426,7 +426,11 @@ def test_bad_overrides_name_the_option(tmp_path, capsys) -> None:
 
 def test_overrides_that_break_a_pair_name_the_option(tmp_path, capsys) -> None:
     runs = tmp_path / "runs"
-    message = _refused(capsys, _train(runs, "--hyperparams", "expert:null", task="resource_collection"), runs)
+    for pair_breaker in ("expert:null", "imitation_coef:0.0"):  # the teacher preset's pair, half undone
+        args = _train(runs, "--preset", "teacher", "--hyperparams", pair_breaker, task="resource_collection")
+        message = _refused(capsys, args, runs)
+        assert message.startswith("--hyperparams: expert and imitation_coef go together"), message
+    message = _refused(capsys, _train(runs, "--hyperparams", "imitation_coef:5.0", task="resource_collection"), runs)
     assert message.startswith("--hyperparams: expert and imitation_coef go together"), message
     message = _refused(capsys, _train(runs, "--hyperparams", "n_epochz:1"), runs)
     assert message == "--hyperparams: unknown key 'n_epochz'", message

@@ -149,10 +149,11 @@ def test_save_and_load_restore_the_expert_and_its_weight(tmp_path) -> None:
     np.testing.assert_array_equal(*for_rows)
 
 
-def test_reward_only_preset_is_the_trainers_defaults_and_leaves_unguided_configs_alone() -> None:
-    """``reward_only`` sets every key the guided recipe changes back to HEPNPPO's and the policy's
-    own defaults, so under it no config is guided and every shipped section that is not guided
-    resolves to what it resolves to without the preset (the grid's older cells still match)."""
+def test_reward_only_preset_is_the_trainers_defaults_and_leaves_other_configs_alone() -> None:
+    """``reward_only`` sets every key a recipe changes back to HEPNPPO's, the policy's and the
+    team reward's defaults, so under it no config is guided or credited, and every shipped section
+    that sets none of those keys resolves to what it resolves to without the preset (the grid's
+    older cells still match)."""
     import inspect
 
     from envs import TASKS
@@ -164,7 +165,8 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_unguided_configs
     trainer = inspect.signature(HEPNPPO.__init__).parameters
     policy = inspect.signature(MAPPOPolicy.__init__).parameters
     resolved = load_config(default_config("rendezvous"), "rendezvous", "hepn", preset="reward_only")
-    for key in set(preset) - {"policy_kwargs"}:
+    assert preset["reward_credit"] == resolved.reward_credit == "team"  # make_vec_env's default
+    for key in set(preset) - {"policy_kwargs", "reward_credit"}:
         default, value = trainer[key].default, resolved.algo_kwargs[key]
         if callable(default):  # a schedule
             assert [value(p) for p in (1.0, 0.5, 0.0)] == pytest.approx([default(p) for p in (1.0, 0.5, 0.0)])
@@ -179,7 +181,7 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_unguided_configs
         kwargs = {k: v for k, v in settings.get("policy_kwargs", {}).items() if k not in preset["policy_kwargs"]}
         return {**{k: v for k, v in settings.items() if k not in preset}, "policy_kwargs": kwargs}
 
-    guided = 0
+    recipes = []
     for task in TASKS:
         for algo in ALGOS:
             shipped = load_config(default_config(task), task, algo)
@@ -188,11 +190,44 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_unguided_configs
                 assert plain.to_yaml_dict() == shipped.to_yaml_dict(), (task, algo)
                 continue
             takes_expert = "imitation_coef" in inspect.signature(ALGOS[algo].algorithm.__init__).parameters
-            assert plain.algo_kwargs.get("expert") is None
+            assert plain.algo_kwargs.get("expert") is None and plain.reward_credit == "team"
             assert plain.algo_kwargs.get("imitation_coef") == (0.0 if takes_expert else None), (task, algo)
-            if shipped.algo_kwargs.get("expert") is None:
-                assert not set(preset) & (set(shipped.algo_kwargs) | set(shipped.policy_kwargs)), (task, algo)
-                assert section(plain) == section(shipped), (task, algo)
+            own = set(preset) & (set(shipped.algo_kwargs) | set(shipped.policy_kwargs))
+            if own or shipped.reward_credit != "team":
+                recipes.append((task, algo))
             else:
-                guided += 1
-    assert guided >= 1  # the shipped Resource Collection default is guided
+                assert section(plain) == section(shipped), (task, algo)
+    assert recipes == [("resource_collection", "hepn")]  # the shipped default's difference rewards
+
+
+def test_teacher_preset_is_the_guided_recipe_and_only_resource_collection_has_one() -> None:
+    """``--preset teacher`` trains the shipped HEPN with the scripted teacher: the imitation term
+    towards ``smooth_assign_and_go``, low noise, no entropy bonus or partition loss, the team
+    reward, 400k agent-steps; the command line still wins over it, and a task without a teacher or
+    a method without HEPNPPO's imitation term refuses it in one line."""
+    from sb3_hepn.run.algos import ALGOS
+
+    config = load_config(default_config(TASK), TASK, "hepn", preset="teacher")
+    assert (config.n_timesteps, config.reward_credit) == (400000, "team")
+    kwargs = config.algo_kwargs
+    assert (kwargs["expert"], kwargs["imitation_coef"], kwargs["ent_coef"], kwargs["partition_coef"]) == (
+        "smooth_assign_and_go",
+        10.0,
+        0.0,
+        0.0,
+    )
+    model = build_model(config, seed=0)
+    assert model.expert.name == "smooth_assign_and_go" and model.expert.n_agents == config.env_kwargs["n_agents"]
+    assert model.imitation_coef(1.0) == 10.0 and model.lr_schedule(1.0) == pytest.approx(1e-3)
+    assert model.max_grad_norm == 1.0 and model.policy.log_std.detach().eq(-2.5).all()
+    overridden = load_config(default_config(TASK), TASK, "hepn", {"imitation_coef": 3.0, "n_timesteps": 1e5}, "teacher")
+    assert (overridden.algo_kwargs["imitation_coef"], overridden.n_timesteps) == (3.0, 100000)
+    for task in ("rendezvous", "pursuit"):
+        expected = f"^--preset teacher: its teacher 'smooth_assign_and_go' plays {TASK}; {task} has none$"
+        with pytest.raises(ConfigError, match=expected):
+            load_config(default_config(task), task, "hepn", preset="teacher")
+    off_policy = [algo for algo, spec in ALGOS.items() if spec.off_policy]
+    for algo in [*off_policy, "sb3-ppo"]:
+        expected = f"^--preset teacher: the teacher's imitation term is HEPNPPO's; {algo} trains with"
+        with pytest.raises(ConfigError, match=expected):
+            load_config(default_config(TASK), TASK, algo, preset="teacher")

@@ -14,22 +14,15 @@ resource_collection_v0:
       visual_range: 1.0
     n_steps: 50                   # steps per rollout and update (Table 1: 200)
     gradient_chunk_size: 4096     # the same update, evaluated in chunks of rows: bounded memory
-  # HEPNPolicy (hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters), guided by a scripted expert:
-  # from the team reward alone it stays at about half the reference's score (docs/results.md, "Defaults").
-  # The imitation term pulls the mean command towards the decentralised ReactiveAssignAndGo's at the
-  # rollout's own observations (docs/method.md, "Expert guidance"), in its smooth form (it closes in
-  # on its place at 3 x the offset per second, not within one step: a function a network can fit);
-  # the low noise keeps the rollout near the deterministic policy's own states. `--preset reward_only` trains from the reward alone.
+  # HEPNPolicy (hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters) from the team reward alone,
+  # each agent's row rewarded with its difference reward D_i = R(z) - R(z without agent i), whose
+  # value moves with that agent's own commands (docs/method.md, "Reward credit"), and no partition
+  # loss, which costs this task (docs/results.md, "Resource Collection from the reward").
+  # `--preset teacher` trains with the scripted teacher instead; `--preset reward_only` is the
+  # learning grid's team-reward trainer.
   hepn:
-    n_timesteps: !!float 4e5      # about 3 min 45 s on this project's 2-core machine
-    expert: smooth_assign_and_go
-    imitation_coef: 10.0
-    learning_rate: lin_1e-3       # the actor's (Table 1: lin_5e-4)
-    max_grad_norm: 1.0            # the actor's gradient clipping (HARL: 10)
-    ent_coef: 0.0
-    partition_coef: 0.0           # the partition loss undoes the guided policy (docs/results.md, "Defaults")
-    policy_kwargs:
-      log_std_init: -2.5
+    reward_credit: difference
+    partition_coef: 0.0
   hepn-nopart: {}                 # HEPN without the partition loss, from the reward alone (the ablation)
   hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
   hepn-nbr: {}                    # HEPN with the kNN cut and the flat EGN's neighbour readout (clusters added)

@@ -89,8 +89,10 @@ def _parser() -> argparse.ArgumentParser:
         "--preset",
         choices=sorted(PRESETS),
         help="named settings over the config's: table1 is the supplement's Table 1 (MAPPO) for the "
-        "trainer (n_steps 200, 5 epochs, one minibatch, lin_5e-4, ...); reward_only drops the expert "
-        "guidance. For the off-policy (SAC) methods table1 is refused and reward_only changes nothing",
+        "trainer (n_steps 200, 5 epochs, one minibatch, lin_5e-4, ...); reward_only the team reward "
+        "with the trainer's own settings (the learning grid's); teacher Resource Collection's scripted "
+        "teacher. For the off-policy (SAC) methods table1 and teacher are refused and reward_only "
+        "changes nothing",
     )
     train.add_argument(
         "--hyperparams",

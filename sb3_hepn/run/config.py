@@ -117,16 +117,32 @@ PRESETS: dict[str, dict[str, Any]] = {
         "max_grad_norm": 10.0,
         "critic_max_grad_norm": 10.0,
     },
-    # learning from the team reward alone: no expert guidance, and HEPNPPO's own noise, entropy
-    # bonus and partition loss (the learning grid trains every method so; docs/method.md, "Expert guidance")
+    # learning from the team reward alone: no expert guidance, every agent's row rewarded with the
+    # team reward, and HEPNPPO's own noise, entropy bonus and partition loss (the learning grid
+    # trains every method so; docs/method.md, "Expert guidance")
     "reward_only": {
         "expert": None,
         "imitation_coef": 0.0,
+        "reward_credit": "team",
         "learning_rate": "lin_5e-4",
         "ent_coef": 0.01,
         "max_grad_norm": 10.0,
         "partition_coef": 1.0,
         "policy_kwargs": {"log_std_init": -0.5},
+    },
+    # Resource Collection's scripted teacher (its only task with one): the imitation term towards
+    # smooth_assign_and_go's commands, low noise, no entropy bonus, no partition loss, 400k
+    # agent-steps (docs/method.md, "Expert guidance"); another task refuses the expert
+    "teacher": {
+        "n_timesteps": 400000,
+        "expert": "smooth_assign_and_go",
+        "imitation_coef": 10.0,
+        "reward_credit": "team",
+        "learning_rate": "lin_1e-3",
+        "ent_coef": 0.0,
+        "max_grad_norm": 1.0,
+        "partition_coef": 0.0,
+        "policy_kwargs": {"log_std_init": -2.5},
     },
 }
 #: what each preset is to the methods not trained by HEPNPPO (HEPNSAC's, SB3's own PPO), whose
@@ -135,6 +151,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 OTHER_TRAINER_PRESETS: dict[str, str | None] = {
     "table1": "the supplement's Table 1 is HEPNPPO's settings",
     "reward_only": None,
+    "teacher": "the teacher's imitation term is HEPNPPO's",
 }
 #: the key of an env id's shared settings
 DEFAULTS_KEY = "defaults"
@@ -488,6 +505,9 @@ def load_config(
             f"{spec.algorithm.__name__}: drop --preset"
         )
     chosen = PRESETS.get(preset or "", {}) if hepn_ppo else {}
+    teacher = chosen.get("expert")
+    if teacher is not None and EXPERTS[teacher].task != task:
+        raise ConfigError(f"--preset {preset}: its teacher {teacher!r} plays {EXPERTS[teacher].task}; {task} has none")
     settings = {k: v for k, v in chosen.items() if k not in spec.fixed and k in takes}
     merged = merge_section(merge_section(shared, section), settings)
     merged = merge_section(merged, overrides or {})
