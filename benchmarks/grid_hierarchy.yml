@@ -15,6 +15,12 @@ defaults:
   transfer_factor: 2        # also scored at 2N
   eval_episodes: 20
 tasks:
-  pursuit: {n_agents: [8, 16], steps: 500000, visual_range: 1.0}
+  pursuit:
+    n_agents: [8, 16]
+    steps: 500000
+    visual_range: 1.0
+    # 5 seeds for the three methods whose 3-seed means decide the N = 8 cell (one seed draws an
+    # initial radial pull that its cell does not recover from: docs/results.md)
+    seeds: {egnn: [0, 1, 2, 3, 4], hepn-nopart: [0, 1, 2, 3, 4], hepn-res-vec: [0, 1, 2, 3, 4], other: [0, 1, 2]}
   rendezvous: {n_agents: [16], steps: 150000, visual_range: 2.0}
   resource_collection: {n_agents: [8, 16], steps: 300000, visual_range: 1.0}
