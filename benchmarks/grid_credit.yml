@@ -5,7 +5,7 @@
 # the same cell of results/grid (the team reward); scores are the team's either way. Resumable:
 # `python -m benchmarks.learning --grid benchmarks/grid_credit.yml --out results/grid_credit --workers 2`.
 defaults:
-  methods: [egnn, hepn-nopart, hepn, mlp]
+  methods: [egnn, hepn-nopart, hepn, mlp, gnn, esp, gcs]  # every method of benchmarks/grid.yml
   seeds: [0, 1, 2]
   half_plane: true
   transfer_factor: 2
