@@ -384,10 +384,12 @@ def test_shipped_configs_are_valid():
             assert model.expert is None  # every shipped section learns from the reward; --preset teacher guides
             if config.reward_credit != "team":  # a credit recipe: its own settings; reward_only undoes them
                 assert config.reward_credit == "difference" and model.partition_coef == 0.0
+                assert model.policy.mean_radius == 1.0
                 credited.append((task, algo))
                 config = load_config(default_config(task), task, algo, preset="reward_only")
                 model = build_model(config, seed=0)
                 assert config.reward_credit == "team" and model.ent_coef == 0.01 and model.policy.log_std.item() == -0.5
+                assert model.policy.mean_radius is None
             # Table 1 where a section states nothing else, but four times as many updates (n_steps 50)
             assert (model.n_steps, model.n_epochs, model.batch_size, model.gamma) == (50, 5, None, 0.99)
             assert model.lr_schedule(1.0) == model.critic_lr_schedule(1.0) == 5e-4

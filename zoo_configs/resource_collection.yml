@@ -17,12 +17,17 @@ resource_collection_v0:
   # HEPNPolicy (hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters) from the team reward alone,
   # each agent's row rewarded with its difference reward D_i = R(z) - R(z without agent i), whose
   # value moves with that agent's own commands (docs/method.md, "Reward credit"), and no partition
-  # loss, which costs this task (docs/results.md, "Resource Collection from the reward").
+  # loss, which costs this task (docs/results.md, "Resource Collection from the reward"). The
+  # action mean is bounded below speed 1: unbounded, it grows with the distance to the pools, and a
+  # team that drifts away can command far outside the action box, where every sample is clipped
+  # alike and nothing is learned again (measured: one `make train` seed of two).
   # `--preset teacher` trains with the scripted teacher instead; `--preset reward_only` is the
   # learning grid's team-reward trainer.
   hepn:
     reward_credit: difference
     partition_coef: 0.0
+    policy_kwargs:
+      mean_radius: 1.0
   hepn-nopart: {}                 # HEPN without the partition loss, from the reward alone (the ablation)
   hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
   hepn-nbr: {}                    # HEPN with the kNN cut and the flat EGN's neighbour readout (clusters added)

@@ -118,8 +118,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "critic_max_grad_norm": 10.0,
     },
     # learning from the team reward alone: no expert guidance, every agent's row rewarded with the
-    # team reward, and HEPNPPO's own noise, entropy bonus and partition loss (the learning grid
-    # trains every method so; docs/method.md, "Expert guidance")
+    # team reward, and HEPNPPO's own noise, entropy bonus and partition loss, the action mean
+    # unbounded (the learning grid trains every method so; docs/method.md, "Expert guidance")
     "reward_only": {
         "expert": None,
         "imitation_coef": 0.0,
@@ -128,7 +128,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ent_coef": 0.01,
         "max_grad_norm": 10.0,
         "partition_coef": 1.0,
-        "policy_kwargs": {"log_std_init": -0.5},
+        "policy_kwargs": {"log_std_init": -0.5, "mean_radius": None},
     },
     # Resource Collection's scripted teacher (its only task with one): the imitation term towards
     # smooth_assign_and_go's commands, low noise, no entropy bonus, no partition loss, 400k
@@ -232,6 +232,15 @@ def _parameters(fn) -> dict[str, inspect.Parameter]:
         for name, p in inspect.signature(fn).parameters.items()
         if name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
     }
+
+
+def _policy_parameters(policy_class: type) -> dict[str, inspect.Parameter]:
+    """The constructor arguments of a policy class and of the classes it derives from."""
+    params: dict[str, inspect.Parameter] = {}
+    for cls in inspect.getmro(policy_class):
+        if "__init__" in vars(cls):
+            params = {**_parameters(cls.__init__), **params}
+    return params
 
 
 def _checked(spec: Field, value: Any, label: str) -> Any:
@@ -509,6 +518,10 @@ def load_config(
     if teacher is not None and EXPERTS[teacher].task != task:
         raise ConfigError(f"--preset {preset}: its teacher {teacher!r} plays {EXPERTS[teacher].task}; {task} has none")
     settings = {k: v for k, v in chosen.items() if k not in spec.fixed and k in takes}
+    if "policy_kwargs" in settings:  # a preset's policy settings reach the policies that take them
+        section_policy = merge_section(shared, section).get("policy", spec.policy)
+        takes_policy = _policy_parameters(spec.algorithm.policy_aliases.get(section_policy, object))
+        settings["policy_kwargs"] = {k: v for k, v in settings["policy_kwargs"].items() if k in takes_policy}
     merged = merge_section(merge_section(shared, section), settings)
     merged = merge_section(merged, overrides or {})
     return validate_section(merged, task, algo, f"{path}: {env_id(task)}.{algo}", _origins(overrides or {}))
@@ -600,10 +613,7 @@ def validate_section(
     policy_kwargs = section.get("policy_kwargs") or {}
     if not isinstance(policy_kwargs, dict):
         raise ConfigError(f"{at.key('policy_kwargs')}: expected a mapping, got {type(policy_kwargs).__name__}")
-    policy_params: dict[str, inspect.Parameter] = {}
-    for cls in inspect.getmro(aliases[policy]):
-        if "__init__" in vars(cls):
-            policy_params = {**_parameters(cls.__init__), **policy_params}
+    policy_params = _policy_parameters(aliases[policy])
     policy_fields, algo_fields = spec.policy_fields, spec.algo_fields
     for key in policy_kwargs:
         if key not in policy_params or key not in policy_fields:
