@@ -20,7 +20,7 @@ resource_collection_v0:
   # loss, which costs this task (docs/results.md, "Resource Collection from the reward"). The
   # action mean is bounded below speed 1: unbounded, it grows with the distance to the pools, and a
   # team that drifts away can command far outside the action box, where every sample is clipped
-  # alike and nothing is learned again (measured: one `make train` seed of two).
+  # alike and nothing is learned again (measured: one `make train` seed of three).
   # `--preset teacher` trains with the scripted teacher instead; `--preset reward_only` is the
   # learning grid's team-reward trainer.
   hepn:
