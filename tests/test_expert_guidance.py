@@ -159,13 +159,11 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_other_configs_al
     from envs import TASKS
     from sb3_hepn.policies import HEPNPolicy
     from sb3_hepn.run.algos import ALGOS
-    from sb3_hepn.run.config import PRESETS
+    from sb3_hepn.run.config import PRESETS, _policy_parameters
 
     preset = PRESETS["reward_only"]
     trainer = inspect.signature(HEPNPPO.__init__).parameters
-    policy = {}  # a graph policy's arguments and its bases'
-    for cls in reversed(inspect.getmro(HEPNPolicy)):
-        policy.update(inspect.signature(cls.__init__).parameters if "__init__" in vars(cls) else {})
+    policy = _policy_parameters(HEPNPolicy)  # a graph policy's arguments and its bases'
     resolved = load_config(default_config("rendezvous"), "rendezvous", "hepn", preset="reward_only")
     assert preset["reward_credit"] == resolved.reward_credit == "team"  # make_vec_env's default
     for key in set(preset) - {"policy_kwargs", "reward_credit"}:
