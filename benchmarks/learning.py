@@ -4,7 +4,9 @@ Each grid cell trains one method on one task with one seed (the method's section
 ``zoo_configs/<task>.yml`` under the ``reward_only`` preset, so that every method learns from the
 team reward alone, with the budget, team size and visual range given here; a spec's
 ``hyperparams`` may add settings to every method of a task, as ``benchmarks/grid_guided.yml`` adds
-the scripted teacher), then evaluates it deterministically:
+the scripted teacher, and its ``method_hyperparams`` settings to one method, as
+``benchmarks/grid_recipe.yml`` bounds the action mean of the policies that have one), then evaluates it
+deterministically:
 
 - ``in_dist``: on the start distribution it was trained on;
 - ``mirrored``: with ``--half-plane``, training starts every team in the half-plane at angle 0
@@ -45,6 +47,7 @@ import numpy as np
 
 from envs import REGISTRY, TASKS
 from sb3_hepn.run.algos import ALGOS
+from sb3_hepn.run.config import merge_section
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = tuple(ALGOS)
@@ -58,7 +61,9 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
     :param spec: the spec, as ``yaml.safe_load`` reads it; a task's entry may override any default,
         its ``steps`` is one budget or one per team size (``{4: 500000, 8: 1000000}``), and its
         ``hyperparams`` are config keys over the ``reward_only`` preset for every method (validated
-        like ``--hyperparams``; a cell records them, so changing them reruns the cells)
+        like ``--hyperparams``; a cell records them, so changing them reruns the cells), and its
+        ``method_hyperparams`` (``{egnn: {policy_kwargs: {mean_radius: 1.0}}}``) more such keys for one
+        of its methods, merged over ``hyperparams`` key by key
     :param smoke: tiny networks and rollouts in every cell
     :return: one cell per (task, N, method, seed), in that order
     :raises ValueError: an unknown task, method or key, or a missing budget (for some N)
@@ -73,6 +78,7 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
         "steps",
         "visual_range",
         "hyperparams",
+        "method_hyperparams",
     }
     defaults = spec.get("defaults", {})
     cells = []
@@ -88,6 +94,12 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
         hyperparams = settings.get("hyperparams") or {}
         if not isinstance(hyperparams, dict):
             raise ValueError(f"grid spec, task {task!r}: 'hyperparams' must be a mapping of config keys")
+        per_method = settings.get("method_hyperparams") or {}
+        if not isinstance(per_method, dict) or not all(isinstance(v, dict) for v in per_method.values()):
+            raise ValueError(f"grid spec, task {task!r}: 'method_hyperparams' must map methods to config keys")
+        strays = sorted(set(per_method) - set(settings["methods"]), key=str)
+        if strays:
+            raise ValueError(f"grid spec, task {task!r}: 'method_hyperparams' names methods it does not run: {strays}")
         seeds, budget = settings["seeds"], settings["steps"]
         missing = sorted(set(settings["n_agents"]) - set(budget)) if isinstance(budget, dict) else []
         if missing:
@@ -95,6 +107,7 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
         for n in settings["n_agents"]:
             steps = budget[n] if isinstance(budget, dict) else budget
             for method in settings["methods"]:
+                changes = merge_section(hyperparams, per_method.get(method, {}))
                 for seed in seeds.get(method, seeds.get("other", [])) if isinstance(seeds, dict) else seeds:
                     cells.append(
                         dict(
@@ -110,7 +123,7 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
                             transfer_agents=int(settings.get("transfer_factor", 2)) * int(n),
                             eval_episodes=int(settings.get("eval_episodes", 10)),
                             smoke=smoke,
-                            **({"hyperparams": hyperparams} if hyperparams else {}),
+                            **({"hyperparams": changes} if changes else {}),
                         )
                     )
     return cells
