@@ -105,6 +105,59 @@ def test_grid_spec_expands_per_task_and_method():
             learning.grid_cells(yaml.safe_load(bad))
 
 
+def test_method_hyperparams_reach_one_method_over_the_tasks_hyperparams():
+    """``method_hyperparams`` merge over the task's ``hyperparams`` key by key for the methods they
+    name and only those: the recipe grid bounds the mean of the policies that have one, its other
+    cells are the credit grid's own (same settings, so they count as finished there), and every
+    cell's settings load; a spec that names a method it does not run, or maps a method to
+    something other than config keys, is refused. Random specs: the merge is the config reader's."""
+    import yaml
+
+    from sb3_hepn.run.config import _policy_parameters, default_config, load_config, merge_section
+
+    def read(name):
+        return learning.grid_cells(yaml.safe_load((learning.ROOT / "benchmarks" / name).read_text()))
+
+    recipe, credit = read("grid_recipe.yml"), read("grid_credit.yml")
+    assert len(recipe) == len(credit) == 42
+    bounded = {m for m in learning.METHODS if "mean_radius" in _policy_parameters(learning.ALGOS[m].policy_class)}
+    for cell, plain in zip(recipe, credit, strict=True):
+        assert cell["hyperparams"]["reward_credit"] == "difference"
+        assert (cell["hyperparams"].get("policy_kwargs") == {"mean_radius": 1.0}) == (cell["method"] in bounded)
+        assert (cell == plain) == (cell["method"] not in bounded)
+        config = load_config(
+            default_config(cell["task"]), cell["task"], cell["method"], cell["hyperparams"], learning.GRID_PRESET
+        )
+        assert config.policy_kwargs.get("mean_radius") == (1.0 if cell["method"] in bounded else None)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        shared = {"ent_coef": float(rng.uniform()), "policy_kwargs": {"log_std_init": float(rng.normal())}}
+        own = {"policy_kwargs": {"mean_radius": float(rng.uniform(0.1, 2))}, "n_epochs": int(rng.integers(1, 9))}
+        methods = list(rng.choice(["mlp", "hepn", "egnn"], size=2, replace=False))
+        spec = {
+            "tasks": {
+                "pursuit": dict(
+                    steps=1,
+                    n_agents=[3],
+                    seeds=[0],
+                    methods=methods,
+                    hyperparams=shared,
+                    method_hyperparams={methods[1]: own},
+                )
+            }
+        }
+        first, second = learning.grid_cells(spec)
+        assert first["hyperparams"] == shared and second["hyperparams"] == merge_section(shared, own)
+        assert second["hyperparams"]["policy_kwargs"].keys() == {"log_std_init", "mean_radius"}
+    for bad, message in (
+        ("{gnn: {n_epochs: 2}}", "does not run: \\['gnn'\\]"),
+        ("{hepn: [n_epochs]}", "must map methods to config keys"),
+        ("[hepn]", "must map methods to config keys"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            learning.grid_cells(yaml.safe_load(SPEC.replace("visual_range: 1.0}", f"method_hyperparams: {bad}}}")))
+
+
 def test_grid_command_runs_a_part_and_reports_every_finished_cell(tmp_path, capsys):
     spec = tmp_path / "grid.yml"
     spec.write_text(SPEC)
