@@ -7,7 +7,8 @@ shapes, long strings and long integers at random keys, numbers written as string
 optimizer arguments the optimizer refuses, env arguments beyond the harness's limits, and bad seeds
 in a run's ``config.yml``. A refusal through ``sb3_hepn.run.cli.main`` is exit status 2, exactly
 one stderr line of at most ``MAX_MESSAGE_CHARS`` characters after ``error: ``, no traceback, within
-:data:`CASE_SECONDS`, and nothing written under the run folder.
+:data:`CASE_SECONDS` of CPU time (and :data:`WAIT_SECONDS` of wall-clock time), and nothing written
+under the run folder.
 """
 
 from __future__ import annotations
@@ -44,8 +45,12 @@ from sb3_hepn.run.config import (
 from sb3_hepn.run.schema import ALGO_FIELDS, MAX_REPR_CHARS, POLICY_FIELDS, SAC_FIELDS, ZOO_FIELDS, Field, short_repr
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the most seconds one refusal (or one accepted config) may take
+#: the most CPU seconds one refusal (or one accepted config) may take: the work it does, which other
+#: processes on a shared machine do not change
 CASE_SECONDS = 2.0
+#: the most wall-clock seconds it may take: catches a wait (a hang on a file or a lock), with room
+#: for a loaded machine
+WAIT_SECONDS = 10.0
 PREFIX = "error: "
 #: the section every generated file starts from (a tiny, valid run), as yaml text by key
 BASE = {"n_timesteps": "1000", "n_envs": "1", "env_kwargs": "{n_agents: 2, max_cycles: 8}", "n_steps": "8"}
@@ -72,18 +77,28 @@ def _flow(value: Any) -> str:
     return yaml.safe_dump(value, default_flow_style=True, width=math.inf).strip()
 
 
+class _Clock:
+    """CPU and wall-clock time since it was made; :meth:`check` bounds both (a refusal is quick)."""
+
+    def __init__(self) -> None:
+        self.cpu, self.wall = time.process_time(), time.perf_counter()
+
+    def check(self, context: object = "") -> None:
+        cpu, wall = time.process_time() - self.cpu, time.perf_counter() - self.wall
+        assert cpu < CASE_SECONDS and wall < WAIT_SECONDS, (cpu, wall, context)
+
+
 def _refused(capsys, args: list[str], runs: Path) -> str:
     """Run the command line: exit 2, one bounded line, no traceback, fast, nothing written; the message."""
     runs.mkdir(exist_ok=True)
-    start = time.perf_counter()
+    clock = _Clock()
     code = main(args)
-    elapsed = time.perf_counter() - start
+    clock.check(args)
     out, err = capsys.readouterr()
     assert code == 2, (code, err[:300])
     assert err.startswith(PREFIX) and err.endswith("\n") and err.count("\n") == 1, err[:300]
     assert len(err) - 1 <= len(PREFIX) + MAX_MESSAGE_CHARS, len(err)
     assert "Traceback" not in out + err, err[:300]
-    assert elapsed < CASE_SECONDS, (elapsed, err[:300])
     assert not any(runs.iterdir()), list(runs.iterdir())
     return err[len(PREFIX) : -1]
 
@@ -94,10 +109,10 @@ def _train(runs: Path, *extra: str, task: str = "rendezvous", algo: str = "hepn"
 
 def _timed_error(fn, *args: Any) -> str:
     """``fn(*args)`` raises a bounded one-line ConfigError, fast; its message."""
-    start = time.perf_counter()
+    clock = _Clock()
     with pytest.raises(ConfigError) as info:
         fn(*args)
-    assert time.perf_counter() - start < CASE_SECONDS
+    clock.check(info.value)
     message = str(info.value)
     assert "\n" not in message and len(message) <= MAX_MESSAGE_CHARS, message[:300]
     return message
@@ -325,7 +340,7 @@ def test_numbers_written_as_strings_are_numbers(tmp_path) -> None:
         lin = field.kind == "schedule" and rng.random() < 0.3
         written = f"lin_{text}" if lin else text
         entry = f"policy_kwargs:{{{key}: {written}}}" if where == "policy" else f"{key}:{written}"
-        start = time.perf_counter()
+        clock = _Clock()
         if case % 2:  # on the command line
             config = load_config(default_config("rendezvous"), "rendezvous", algo, parse_overrides([entry], "x"))
         else:  # in a file, a plain scalar
@@ -333,7 +348,7 @@ def test_numbers_written_as_strings_are_numbers(tmp_path) -> None:
             lines = {"policy_kwargs": f"{{{key}: {written}}}"} if where == "policy" else {key: written}
             path.write_text(f"rendezvous_v0:\n  {algo}:\n{_section_of(algo, **lines)}")
             config = load_config(path, "rendezvous", algo)
-        assert time.perf_counter() - start < CASE_SECONDS
+        clock.check(entry)
         if where == "policy":
             got = config.policy_kwargs[key]
         else:
