@@ -36,6 +36,7 @@ from sb3_hepn.run.config import (
     MAX_INT_DIGITS,
     MAX_MESSAGE_CHARS,
     MAX_SEED,
+    PRESETS,
     ConfigError,
     default_config,
     load_config,
@@ -451,6 +452,57 @@ def test_overrides_that_break_a_pair_name_the_option(tmp_path, capsys) -> None:
     assert message == "--hyperparams: unknown key 'n_epochz'", message
     message = _refused(capsys, _train(runs, "--hyperparams", "policy_kwargs:{hiden_dim: 3}"), runs)
     assert message == "--hyperparams policy_kwargs: unknown key 'hiden_dim'", message
+
+
+def test_the_teacher_preset_under_random_overrides(tmp_path, capsys) -> None:
+    """``--preset teacher`` with random tasks, methods and overrides: a task without the teacher, or
+    a method without HEPNPPO's imitation term, is refused first; overrides that leave an expert
+    without ``imitation_coef > 0`` (or the reverse) are refused naming ``--hyperparams``; every
+    other case loads, each override winning and the preset's own value for every key not given."""
+    from sb3_hepn.ppo import HEPNPPO
+
+    rng = np.random.default_rng(61)
+    teacher = PRESETS["teacher"]
+    choices = {
+        "expert": (None, "smooth_assign_and_go"),
+        "imitation_coef": (0.0, 1.0, 5.0),
+        "ent_coef": (0.0, 0.01),
+        "n_timesteps": (1000, 50000),
+        "reward_credit": ("team", "difference"),
+    }
+    outcomes = set()
+    for case in range(200):
+        task = "resource_collection" if rng.random() < 0.7 else TASKS[int(rng.integers(len(TASKS)))]
+        algo = list(ALGOS)[int(rng.integers(len(ALGOS)))] if rng.random() < 0.3 else "hepn"
+        keys = rng.choice(list(choices), size=int(rng.integers(0, 4)), replace=False)
+        overrides = {str(k): choices[k][int(rng.integers(len(choices[k])))] for k in keys}
+        merged = {k: overrides.get(k, teacher[k]) for k in choices}
+        if not issubclass(ALGOS[algo].algorithm, HEPNPPO):
+            expected, outcome = f"--preset teacher: the teacher's imitation term is HEPNPPO's; {algo} trains", "trainer"
+        elif task != "resource_collection":
+            expected, outcome = (
+                f"--preset teacher: its teacher 'smooth_assign_and_go' plays resource_collection; {task} has none",
+                "task",
+            )
+        elif (merged["expert"] is None) != (merged["imitation_coef"] == 0.0):
+            expected, outcome = "--hyperparams: expert and imitation_coef go together", "pair"
+        else:
+            config = load_config(default_config(task), task, algo, overrides, preset="teacher")
+            assert (config.n_timesteps, config.reward_credit) == (merged["n_timesteps"], merged["reward_credit"])
+            kwargs = config.algo_kwargs
+            got = (kwargs.get("expert"), kwargs.get("imitation_coef", 0.0), kwargs["ent_coef"])
+            assert got == (merged["expert"], merged["imitation_coef"], merged["ent_coef"]), (overrides, got)
+            outcomes.add("loaded")
+            continue
+        outcomes.add(outcome)
+        if case % 4:
+            message = _timed_error(load_config, default_config(task), task, algo, overrides, "teacher")
+        else:
+            pairs = [f"{k}:{'null' if v is None else v}" for k, v in overrides.items()]
+            args = _train(tmp_path / f"runs{case}", "--preset", "teacher", task=task, algo=algo)
+            message = _refused(capsys, args + (["--hyperparams", *pairs] if pairs else []), tmp_path / f"runs{case}")
+        assert message.startswith(expected), (overrides, message)
+    assert outcomes == {"trainer", "task", "pair", "loaded"}
 
 
 # ------------------------------------------------------------------ 4. a method's own policy
