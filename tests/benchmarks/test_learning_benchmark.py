@@ -118,13 +118,14 @@ def test_method_hyperparams_reach_one_method_over_the_tasks_hyperparams():
     def read(name):
         return learning.grid_cells(yaml.safe_load((learning.ROOT / "benchmarks" / name).read_text()))
 
-    recipe, credit = read("grid_recipe.yml"), read("grid_credit.yml")
-    assert len(recipe) == len(credit) == 42
+    recipe, credit = read("grid_recipe.yml"), {learning.cell_name(c): c for c in read("grid_credit.yml")}
+    assert len(recipe) == len(credit) + 6 == 48  # the credit grid's cells and the task cut's
     bounded = {m for m in learning.METHODS if "mean_radius" in _policy_parameters(learning.ALGOS[m].policy_class)}
-    for cell, plain in zip(recipe, credit, strict=True):
+    for cell in recipe:
         assert cell["hyperparams"]["reward_credit"] == "difference"
         assert (cell["hyperparams"].get("policy_kwargs") == {"mean_radius": 1.0}) == (cell["method"] in bounded)
-        assert (cell == plain) == (cell["method"] not in bounded)
+        plain = credit.get(learning.cell_name(cell), {"method": "hepn-task"})
+        assert (cell == plain) == (cell["method"] not in bounded), cell
         config = load_config(
             default_config(cell["task"]), cell["task"], cell["method"], cell["hyperparams"], learning.GRID_PRESET
         )
