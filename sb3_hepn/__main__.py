@@ -1,10 +1,17 @@
 """``python -m sb3_hepn``: the command line (:mod:`sb3_hepn.run.cli`)."""
 
+import signal
 import sys
 
-try:  # Ctrl-C while the interpreter imports torch ends quietly too
+# Ctrl-C while the interpreter imports torch ends quietly too. It is held until the imports end:
+# a KeyboardInterrupt raised inside torch's native start-up (pybind11) aborts the interpreter.
+held: list[int] = []
+previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+try:
     from sb3_hepn.run.cli import main
-except KeyboardInterrupt:
+finally:
+    signal.signal(signal.SIGINT, previous)
+if held:
     sys.exit(130)
 
 sys.exit(main())
