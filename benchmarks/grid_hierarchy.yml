@@ -5,8 +5,9 @@
 # the same cut on the task's links (docs/method.md, "Partition loss"), `hepn-nbr` the kNN cut with the
 # flat EGN's neighbour readout, `hepn-res` that with the hierarchy a residual from 0, `hepn-res-vec`
 # that with the cluster vectors alone (no cluster scalars in the readout). Budgets and visual ranges are
-# those of benchmarks/grid.yml, so its N = 8 cells of egnn, hepn-nopart and hepn (seeds 0 to 2)
-# are the same cells. Resumable: `python -m benchmarks.learning --grid benchmarks/grid_hierarchy.yml
+# those of benchmarks/grid.yml, so its N = 4 and N = 8 cells of egnn, hepn-nopart and hepn (seeds 0
+# to 2) are the same cells. Pursuit N = 4 is the shipped config's team size, where the dense loss is
+# the best measured (results/grid) and HEPN without it is not. Resumable: `python -m benchmarks.learning --grid benchmarks/grid_hierarchy.yml
 # --out results/grid_hierarchy --workers 2` runs what is missing.
 defaults:
   methods: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr, hepn-res, hepn-res-vec]
@@ -16,7 +17,7 @@ defaults:
   eval_episodes: 20
 tasks:
   pursuit:
-    n_agents: [8, 16]
+    n_agents: [4, 8, 16]
     steps: 500000
     visual_range: 1.0
     # 5 seeds for the three methods whose 3-seed means decide the N = 8 cell (one seed draws an

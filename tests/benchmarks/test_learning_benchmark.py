@@ -159,6 +159,32 @@ def test_method_hyperparams_reach_one_method_over_the_tasks_hyperparams():
             learning.grid_cells(yaml.safe_load(SPEC.replace("visual_range: 1.0}", f"method_hyperparams: {bad}}}")))
 
 
+def test_the_hierarchy_grid_shares_the_reward_only_grids_cells():
+    """The partition-options grid runs egnn, hepn-nopart and hepn with the settings of the
+    reward-only grid wherever both have a cell, so those cells are one and the same (the committed
+    ones were copied): every cell name the two grids share has one settings, and the shared cells
+    are the three methods' Pursuit and Resource Collection cells at the sizes both grids run."""
+    import yaml
+
+    def read(name):
+        cells = learning.grid_cells(yaml.safe_load((learning.ROOT / "benchmarks" / name).read_text()))
+        return {learning.cell_name(c): c for c in cells}
+
+    hierarchy, grid = read("grid_hierarchy.yml"), read("grid.yml")
+    shared = hierarchy.keys() & grid.keys()
+    assert {(c["task"], c["n_agents"], c["method"]) for c in map(hierarchy.get, shared)} == {
+        (task, n, method)
+        for task, sizes in (("pursuit", (4, 8)), ("resource_collection", (8,)))
+        for n in sizes
+        for method in ("egnn", "hepn-nopart", "hepn")
+    }
+    for name in shared:
+        assert hierarchy[name] == grid[name], name
+        copied, original = (learning.ROOT / "results" / d / "cells" / f"{name}.json" for d in ("grid_hierarchy", "grid"))
+        if copied.exists():
+            assert copied.read_bytes() == original.read_bytes(), name
+
+
 def test_grid_command_runs_a_part_and_reports_every_finished_cell(tmp_path, capsys):
     spec = tmp_path / "grid.yml"
     spec.write_text(SPEC)
