@@ -171,6 +171,7 @@ def test_the_hierarchy_grid_shares_the_reward_only_grids_cells():
         return {learning.cell_name(c): c for c in cells}
 
     hierarchy, grid = read("grid_hierarchy.yml"), read("grid.yml")
+    outs = ("grid_hierarchy", "grid")
     shared = hierarchy.keys() & grid.keys()
     assert {(c["task"], c["n_agents"], c["method"]) for c in map(hierarchy.get, shared)} == {
         (task, n, method)
@@ -180,7 +181,7 @@ def test_the_hierarchy_grid_shares_the_reward_only_grids_cells():
     }
     for name in shared:
         assert hierarchy[name] == grid[name], name
-        copied, original = (learning.ROOT / "results" / d / "cells" / f"{name}.json" for d in ("grid_hierarchy", "grid"))
+        copied, original = (learning.ROOT / "results" / out / "cells" / f"{name}.json" for out in outs)
         if copied.exists():
             assert copied.read_bytes() == original.read_bytes(), name
 
