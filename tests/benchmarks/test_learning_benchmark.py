@@ -159,6 +159,29 @@ def test_method_hyperparams_reach_one_method_over_the_tasks_hyperparams():
             learning.grid_cells(yaml.safe_load(SPEC.replace("visual_range: 1.0}", f"method_hyperparams: {bad}}}")))
 
 
+def test_every_committed_grid_spec_builds_cells_whose_configs_load():
+    """Each ``benchmarks/grid*.yml`` is a valid spec, and every cell it runs has a config the
+    config reader accepts for that method under the grid's preset, so no committed grid fails at a
+    cell hours into its run; a spec's cells have distinct names (one file each)."""
+    import yaml
+
+    from sb3_hepn.run.config import default_config, load_config
+
+    specs = sorted((learning.ROOT / "benchmarks").glob("grid*.yml"))
+    assert len(specs) >= 9
+    for spec in specs:
+        cells = learning.grid_cells(yaml.safe_load(spec.read_text()))
+        assert cells and len({learning.cell_name(c) for c in cells}) == len(cells), spec.name
+        for cell in cells:
+            load_config(
+                default_config(cell["task"]),
+                cell["task"],
+                cell["method"],
+                cell.get("hyperparams") or {},
+                learning.GRID_PRESET,
+            )
+
+
 def test_the_hierarchy_grid_shares_the_reward_only_grids_cells():
     """The partition-options grid runs egnn, hepn-nopart and hepn with the settings of the
     reward-only grid wherever both have a cell, so those cells are one and the same (the committed
