@@ -192,7 +192,7 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_other_configs_al
             takes_expert = "imitation_coef" in inspect.signature(ALGOS[algo].algorithm.__init__).parameters
             assert plain.algo_kwargs.get("expert") is None and plain.reward_credit == "team"
             assert plain.algo_kwargs.get("imitation_coef") == (0.0 if takes_expert else None), (task, algo)
-            own = set(preset) & (set(shipped.algo_kwargs) | set(shipped.policy_kwargs))
+            own = set(preset) & set(shipped.algo_kwargs) | set(preset["policy_kwargs"]) & set(shipped.policy_kwargs)
             if own or shipped.reward_credit != "team":
                 recipes.append((task, algo))
             else:

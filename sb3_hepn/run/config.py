@@ -119,7 +119,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # learning from the team reward alone: no expert guidance, every agent's row rewarded with the
     # team reward, and HEPNPPO's own noise, entropy bonus and partition loss, the action mean
-    # unbounded (the learning grid trains every method so; docs/method.md, "Expert guidance")
+    # unbounded, HEPNPolicy's own partition and readout (the learning grid trains every method so,
+    # whatever a task's shipped section chose; docs/method.md, "Expert guidance")
     "reward_only": {
         "expert": None,
         "imitation_coef": 0.0,
@@ -128,7 +129,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ent_coef": 0.01,
         "max_grad_norm": 10.0,
         "partition_coef": 1.0,
-        "policy_kwargs": {"log_std_init": -0.5, "mean_radius": None},
+        "policy_kwargs": {
+            "log_std_init": -0.5,
+            "mean_radius": None,
+            "partition": "gaussian",
+            "readout": "eq17",
+            "residual_hierarchy": False,
+            "cluster_scalars": True,
+        },
     },
     # Resource Collection's scripted teacher (its only task with one): the imitation term towards
     # smooth_assign_and_go's commands, low noise, no entropy bonus, no partition loss, 400k
@@ -521,7 +529,9 @@ def load_config(
     if "policy_kwargs" in settings:  # a preset's policy settings reach the policies that take them
         section_policy = merge_section(shared, section).get("policy", spec.policy)
         takes_policy = _policy_parameters(spec.algorithm.policy_aliases.get(section_policy, object))
-        settings["policy_kwargs"] = {k: v for k, v in settings["policy_kwargs"].items() if k in takes_policy}
+        settings["policy_kwargs"] = {
+            k: v for k, v in settings["policy_kwargs"].items() if k in takes_policy and k not in spec.policy_fixed
+        }
     merged = merge_section(merge_section(shared, section), settings)
     merged = merge_section(merged, overrides or {})
     return validate_section(merged, task, algo, f"{path}: {env_id(task)}.{algo}", _origins(overrides or {}))
