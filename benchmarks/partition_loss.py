@@ -1,7 +1,8 @@
 """What HEPN's partition loss does during training: its terms, its gradient against the policy's,
 and how far the best hard partition of an observed graph lies below an uninformative one.
 
-For one task and team size: train HEPN from the shipped config, and at the start and after
+For one task and team size: train HEPN with the paper's dense loss (the shipped config under the
+learning grid's ``reward_only`` preset: ``HEPNPolicy``'s own partition), and at the start and after
 ``--steps`` agent-steps measure on the last rollout's rows
 
 - the partition loss ``L_cut + beta L_orth`` of the actor, and each term;
@@ -144,7 +145,8 @@ def main(argv: list[str] | None = None) -> None:
     from sb3_hepn.run.models import build_model
 
     torch.set_num_threads(1)
-    config = load_config(default_config(args.task), args.task, "hepn", {"env_kwargs": {"n_agents": args.agents}})
+    overrides = {"env_kwargs": {"n_agents": args.agents}}
+    config = load_config(default_config(args.task), args.task, "hepn", overrides, preset="reward_only")
     model = build_model(config, seed=args.seed)
     head = {"task": args.task, "N": args.agents, "seed": args.seed}
     model.learn(model.n_steps * model.n_envs)  # one rollout (SB3's n_envs: rows, copies x agents)

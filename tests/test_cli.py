@@ -395,8 +395,24 @@ def test_shipped_configs_are_valid():
             assert model.lr_schedule(1.0) == model.critic_lr_schedule(1.0) == 5e-4
             assert load_config(default_config(task), task, algo, preset="table1").algo_kwargs["n_steps"] == 200
             assert model.partition_coef == (0.0 if algo == "hepn-nopart" else 1.0)
+            if (task, algo) == ("pursuit", "hepn"):  # the residual hierarchy; reward_only undoes it
+                assert config.policy_kwargs == {**ALGOS["hepn-res-vec"].policy_fixed}
+                actor = _hepn_network(model)
+                assert (actor.partition, actor.readout, actor.cluster_scalars) == ("knn_mincut", "neighbours", False)
+                assert actor.hierarchy_gate is not None
+                plain = load_config(default_config(task), task, algo, preset="reward_only")
+                plain = _hepn_network(build_model(plain, seed=0))
+                assert (plain.partition, plain.readout, plain.hierarchy_gate) == ("gaussian", "eq17", None)
     assert credited == [("resource_collection", "hepn")]
     assert off_policy == ["mlp-sac", "egnn-sac", "hepn-sac-norm", "hepn-sac"] * len(REGISTRY)
+
+
+def _hepn_network(model):
+    """The actor's HEPN network of a HEPNPPO model."""
+    from sb3_hepn.nn.hepn import HEPN
+
+    (network,) = {m for m in model.policy.modules() if isinstance(m, HEPN) and m.out == "action"}
+    return network
 
 
 def _check_shipped_sac(task, algo, config, model) -> None:

@@ -197,7 +197,8 @@ def test_reward_only_preset_is_the_trainers_defaults_and_leaves_other_configs_al
                 recipes.append((task, algo))
             else:
                 assert section(plain) == section(shipped), (task, algo)
-    assert recipes == [("resource_collection", "hepn")]  # the shipped default's difference rewards
+    # Pursuit's residual hierarchy, Resource Collection's difference rewards
+    assert recipes == [("pursuit", "hepn"), ("resource_collection", "hepn")]
 
 
 def test_teacher_preset_is_the_guided_recipe_and_only_resource_collection_has_one() -> None:

@@ -14,7 +14,19 @@ pursuit_v0:
       visual_range: 1.0
     n_steps: 50                   # steps per rollout and update (Table 1: 200)
     gradient_chunk_size: 4096     # the same update, evaluated in chunks of rows: bounded memory
-  hepn: {}                        # HEPNPolicy: hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters
+  # HEPNPolicy (hidden 64, messages 16, 1 + 1 EGN layers, 3 clusters) with the flat EGN's neighbour
+  # readout and the hierarchy as a residual from 0 that adds its cluster vectors alone through a
+  # learned gate, its partition loss MinCutPool's cut on the k-nearest-neighbour graph (the
+  # `hepn-res-vec` method): the best HEPN measured on Pursuit over N = 4 and 8, level with the
+  # paper's dense loss at N = 4 and 0.41 above it at N = 8; without a partition loss HEPN runs away
+  # on 2 seeds of 5 at N = 4 (docs/results.md, "The partition options").
+  # `--preset reward_only` trains HEPNPolicy's own partition and readout.
+  hepn:
+    policy_kwargs:
+      partition: knn_mincut
+      readout: neighbours
+      residual_hierarchy: true
+      cluster_scalars: false
   hepn-nopart: {}                 # the same without the partition loss (the ablation)
   hepn-knn: {}                    # HEPN with the normalised cut on the k-nearest-neighbour graph
   hepn-nbr: {}                    # HEPN with the kNN cut and the flat EGN's neighbour readout (clusters added)

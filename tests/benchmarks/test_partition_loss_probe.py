@@ -13,9 +13,9 @@ from sb3_hepn.run.models import build_model
 
 
 def _model(n_agents: int = 2):
-    config = load_config(
-        default_config("pursuit"), "pursuit", "hepn", {"env_kwargs": {"n_agents": n_agents}, "n_envs": 1, "n_steps": 16}
-    )
+    """HEPN with the dense loss, as the probe trains it (the grid's preset)."""
+    overrides = {"env_kwargs": {"n_agents": n_agents}, "n_envs": 1, "n_steps": 16}
+    config = load_config(default_config("pursuit"), "pursuit", "hepn", overrides, preset="reward_only")
     model = build_model(config, seed=0)
     model.learn(16 * n_agents)
     return model
