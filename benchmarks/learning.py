@@ -134,6 +134,14 @@ def finished_cells(cells: list[dict[str, Any]], out: Path) -> list[dict[str, Any
     return [c for c in cells if _finished(out / "cells", c)]
 
 
+def cell_config(cell: dict[str, Any]):
+    """The run config a cell trains from: its method's section of the task's shipped config under
+    the grid's preset, with the spec's ``hyperparams`` (before the cell's budget and env settings)."""
+    from sb3_hepn.run.config import default_config, load_config
+
+    return load_config(default_config(cell["task"]), cell["task"], cell["method"], cell.get("hyperparams"), GRID_PRESET)
+
+
 def cell_name(cell: dict[str, Any]) -> str:
     """The file name of a cell's result: task, team size, method and seed."""
     return f"{cell['task']}__N{cell['n_agents']}__{cell['method']}__seed{cell['seed']}"
@@ -187,12 +195,11 @@ def run_cell(cell: dict[str, Any], version: str | None = None, prepare: Callable
     from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_hepn.common.evaluation import evaluate
-    from sb3_hepn.run.config import default_config, load_config
     from sb3_hepn.run.models import build_model, with_policy_of
 
     torch.set_num_threads(cell.get("threads", 1))
     task, method, seed = cell["task"], cell["method"], cell["seed"]
-    config = load_config(default_config(task), task, method, cell.get("hyperparams"), preset=GRID_PRESET)
+    config = cell_config(cell)
     config.n_timesteps = cell["steps"]
     config.env_kwargs.update(n_agents=cell["n_agents"], visual_range=cell["visual_range"])
     if cell["half_plane"]:
@@ -235,7 +242,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None, prepare: Callable
         result["mirrored"] = evaluate(model, task, mirrored, episodes=n_eval, seed=20_000 + seed)
     if ALGOS[method].is_graph and cell["transfer_agents"]:
         bigger = dict(config.env_kwargs, n_agents=cell["transfer_agents"])
-        other = load_config(default_config(task), task, method, cell.get("hyperparams"), preset=GRID_PRESET)
+        other = cell_config(cell)
         other.env_kwargs = bigger
         if cell.get("smoke"):
             shrink(other)

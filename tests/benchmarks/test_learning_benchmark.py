@@ -165,21 +165,13 @@ def test_every_committed_grid_spec_builds_cells_whose_configs_load():
     cell hours into its run; a spec's cells have distinct names (one file each)."""
     import yaml
 
-    from sb3_hepn.run.config import default_config, load_config
-
     specs = sorted((learning.ROOT / "benchmarks").glob("grid*.yml"))
     assert len(specs) >= 9
     for spec in specs:
         cells = learning.grid_cells(yaml.safe_load(spec.read_text()))
         assert cells and len({learning.cell_name(c) for c in cells}) == len(cells), spec.name
         for cell in cells:
-            load_config(
-                default_config(cell["task"]),
-                cell["task"],
-                cell["method"],
-                cell.get("hyperparams") or {},
-                learning.GRID_PRESET,
-            )
+            assert learning.cell_config(cell).n_timesteps > 0, learning.cell_name(cell)
 
 
 def test_the_hierarchy_grid_shares_the_reward_only_grids_cells():
