@@ -13,6 +13,10 @@ defaults:
 tasks:
   resource_collection:
     n_agents: [8, 16]
+    # at N = 16: EGNN, HEPN without its loss, the dense loss and the best variant at N = 8
+    methods:
+      16: [egnn, hepn-nopart, hepn, hepn-res-vec]
+      other: [egnn, hepn-nopart, hepn, hepn-knn, hepn-task, hepn-nbr, hepn-res, hepn-res-vec]
     steps: 400000
     visual_range: 1.0
     hyperparams:

@@ -59,7 +59,9 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
     """The cells of a grid spec (``benchmarks/grid.yml``: ``defaults`` and one entry per task).
 
     :param spec: the spec, as ``yaml.safe_load`` reads it; a task's entry may override any default,
-        its ``steps`` is one budget or one per team size (``{4: 500000, 8: 1000000}``), and its
+        its ``steps`` is one budget or one per team size (``{4: 500000, 8: 1000000}``), its
+        ``methods`` one list or one per team size with ``other`` for the rest
+        (``{16: [egnn, hepn], other: [egnn, hepn, hepn-knn]}``), and its
         ``hyperparams`` are config keys over the ``reward_only`` preset for every method (validated
         like ``--hyperparams``; a cell records them, so changing them reruns the cells), and its
         ``method_hyperparams`` (``{egnn: {policy_kwargs: {mean_radius: 1.0}}}``) more such keys for one
@@ -88,7 +90,10 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
         missing = [key for key in ("steps", "methods", "n_agents", "seeds") if key not in settings]
         if task not in REGISTRY or unknown or missing:
             raise ValueError(f"grid spec, task {task!r}: unknown task, unknown keys {unknown} or missing {missing}")
-        bad = sorted(set(settings["methods"]) - set(METHODS))
+        methods = settings["methods"]
+        methods_at = {int(n): _methods_at(methods, int(n), task) for n in settings["n_agents"]}
+        every_method = {m for listed in methods_at.values() for m in listed}
+        bad = sorted(every_method - set(METHODS))
         if bad:
             raise ValueError(f"grid spec, task {task!r}: unknown methods {bad}; expected some of {list(METHODS)}")
         hyperparams = settings.get("hyperparams") or {}
@@ -97,7 +102,7 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
         per_method = settings.get("method_hyperparams") or {}
         if not isinstance(per_method, dict) or not all(isinstance(v, dict) for v in per_method.values()):
             raise ValueError(f"grid spec, task {task!r}: 'method_hyperparams' must map methods to config keys")
-        strays = sorted(set(per_method) - set(settings["methods"]), key=str)
+        strays = sorted(set(per_method) - every_method, key=str)
         if strays:
             raise ValueError(f"grid spec, task {task!r}: 'method_hyperparams' names methods it does not run: {strays}")
         seeds, budget = settings["seeds"], settings["steps"]
@@ -106,7 +111,7 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
             raise ValueError(f"grid spec, task {task!r}: 'steps' per team size has no budget for N = {missing}")
         for n in settings["n_agents"]:
             steps = budget[n] if isinstance(budget, dict) else budget
-            for method in settings["methods"]:
+            for method in methods_at[int(n)]:
                 changes = merge_section(hyperparams, per_method.get(method, {}))
                 for seed in seeds.get(method, seeds.get("other", [])) if isinstance(seeds, dict) else seeds:
                     cells.append(
@@ -127,6 +132,21 @@ def grid_cells(spec: dict[str, Any], smoke: bool = False) -> list[dict[str, Any]
                         )
                     )
     return cells
+
+
+def _methods_at(methods: Any, n_agents: int, task: str) -> list[str]:
+    """A task entry's methods at one team size: ``methods`` is a list, or a mapping from team sizes
+    (and ``other``) to lists."""
+    if isinstance(methods, dict):
+        unknown = sorted((str(k) for k in methods if k != "other" and not isinstance(k, int)), key=str)
+        if unknown:
+            raise ValueError(f"grid spec, task {task!r}: 'methods' has keys {unknown}; expected team sizes, 'other'")
+        methods = methods.get(n_agents, methods.get("other"))
+        if methods is None:
+            raise ValueError(f"grid spec, task {task!r}: 'methods' per team size has no list for N = {n_agents}")
+    if not isinstance(methods, list) or not all(isinstance(m, str) for m in methods):
+        raise ValueError(f"grid spec, task {task!r}: 'methods' must be a list of method names (at N = {n_agents})")
+    return methods
 
 
 def finished_cells(cells: list[dict[str, Any]], out: Path) -> list[dict[str, Any]]:

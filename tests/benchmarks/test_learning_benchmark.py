@@ -105,6 +105,40 @@ def test_grid_spec_expands_per_task_and_method():
             learning.grid_cells(yaml.safe_load(bad))
 
 
+def test_methods_per_team_size_pick_each_sizes_cells():
+    """``methods`` as a mapping from team sizes (and ``other``) gives each N its own methods, in
+    order, with the seeds the method has; random mappings over random sizes are expanded exactly,
+    and a mapping with a key that is neither a size nor ``other``, a size without a list, or a list
+    that is not method names is refused."""
+    rng = np.random.default_rng(0)
+    pool = ["mlp", "hepn", "egnn", "hepn-nopart"]
+    for _ in range(40):
+        sizes = sorted(int(n) for n in rng.choice([2, 3, 4, 6, 8], size=int(rng.integers(1, 4)), replace=False))
+        per_size = {n: list(rng.choice(pool, size=int(rng.integers(1, 4)), replace=False)) for n in sizes[1:]}
+        other = list(rng.choice(pool, size=2, replace=False))
+        spec = {
+            "tasks": {
+                "pursuit": dict(
+                    steps=1, n_agents=sizes, seeds={"hepn": [0, 1], "other": [3]}, methods={**per_size, "other": other}
+                )
+            }
+        }
+        expected = [
+            (n, m, seed) for n in sizes for m in per_size.get(n, other) for seed in ([0, 1] if m == "hepn" else [3])
+        ]
+        assert [(c["n_agents"], c["method"], c["seed"]) for c in learning.grid_cells(spec)] == expected
+    for methods, message in (
+        ({"sixteen": ["hepn"], "other": ["mlp"]}, "expected team sizes, 'other'"),
+        ({4: ["hepn"]}, r"no list for N = 3"),
+        ({3: "hepn"}, "must be a list of method names"),
+        ({3: ["ppo"]}, r"unknown methods \['ppo'\]"),
+        ("hepn", "must be a list of method names"),
+    ):
+        spec = {"tasks": {"pursuit": dict(steps=1, n_agents=[3], seeds=[0], methods=methods)}}
+        with pytest.raises(ValueError, match=message):
+            learning.grid_cells(spec)
+
+
 def test_method_hyperparams_reach_one_method_over_the_tasks_hyperparams():
     """``method_hyperparams`` merge over the task's ``hyperparams`` key by key for the methods they
     name and only those: the recipe grid bounds the mean of the policies that have one, its other
