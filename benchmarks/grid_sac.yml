@@ -3,7 +3,9 @@
 # norm-only Q head) and by HEPNPPO (`hepn`), and the MLP with the off-policy algorithm (`mlp-sac`),
 # from the team reward alone, with the same budget per task. The report's "env steps to 0.9" and
 # "seconds to 0.9" columns are the comparison: fewer environment steps is what off-policy learning
-# is for on real robots, the seconds are what it costs on this machine. Resumable:
+# is for on real robots, the seconds are what it costs on this machine. The norm-only Q head runs on
+# Rendezvous and Pursuit N = 4, the two cheapest tasks: it cannot tell an action toward a target from
+# one away from it (docs/method.md), and those two cells measure what that costs. Resumable:
 # `python -m benchmarks.learning --grid benchmarks/grid_sac.yml --out results/grid_sac --workers 2`.
 defaults:
   methods: [hepn-sac, hepn-sac-norm, mlp-sac, hepn]
@@ -12,6 +14,10 @@ defaults:
   transfer_factor: 2
   eval_episodes: 20
 tasks:
-  pursuit: {n_agents: [4, 8], steps: 200000, visual_range: 1.0}
+  pursuit:
+    n_agents: [4, 8]
+    steps: 200000
+    visual_range: 1.0
+    methods: {4: [hepn-sac, hepn-sac-norm, mlp-sac, hepn], other: [hepn-sac, mlp-sac, hepn]}
   rendezvous: {n_agents: [4], steps: 100000, visual_range: 2.0}
-  resource_collection: {n_agents: [4], steps: 300000, visual_range: 1.0}
+  resource_collection: {n_agents: [4], steps: 300000, visual_range: 1.0, methods: [hepn-sac, mlp-sac, hepn]}
