@@ -16,7 +16,9 @@ defaults:
 tasks:
   pursuit:
     n_agents: [4, 8]
-    steps: 200000
+    # at 200k agent-steps (25k env steps) no method learns N = 8 (0.10 to 0.14); 500k is the PPO
+    # grids' budget, so `hepn`'s N = 8 cells are results/grid_hierarchy's
+    steps: {4: 200000, 8: 500000}
     visual_range: 1.0
     methods: {4: [hepn-sac, hepn-sac-norm, mlp-sac, hepn], other: [hepn-sac, mlp-sac, hepn]}
   rendezvous: {n_agents: [4], steps: 100000, visual_range: 2.0}
