@@ -235,6 +235,32 @@ def test_the_hierarchy_grid_shares_the_reward_only_grids_cells():
             assert copied.read_bytes() == original.read_bytes(), name
 
 
+def test_a_cell_two_grids_run_with_one_setting_is_one_result():
+    """Where two committed grids (``benchmarks/<name>.yml``, results in ``results/<name>``) store a
+    cell of the same name, settings and run config, both results are the same file: the cell was
+    copied, not rerun under other code. (A cell whose run config differs, because the shipped
+    config changed between the two runs, is another run.)"""
+    import itertools
+
+    import yaml
+
+    grids = {}
+    for spec in sorted((learning.ROOT / "benchmarks").glob("grid*.yml")):
+        cells = learning.grid_cells(yaml.safe_load(spec.read_text()))
+        grids[spec.stem] = {learning.cell_name(c): c for c in cells}
+    compared = 0
+    for first, second in itertools.combinations(grids, 2):
+        for name in grids[first].keys() & grids[second].keys():
+            stored = [learning.ROOT / "results" / grid / "cells" / f"{name}.json" for grid in (first, second)]
+            if grids[first][name] != grids[second][name] or not all(path.exists() for path in stored):
+                continue
+            configs = [json.loads(path.read_text())["config"] for path in stored]
+            if configs[0] == configs[1]:
+                assert stored[0].read_bytes() == stored[1].read_bytes(), (first, second, name)
+                compared += 1
+    assert compared >= 3 * 3 * 3 + 3  # grid and grid_hierarchy (9 cells), grid_sac's Pursuit N = 8
+
+
 def test_grid_command_runs_a_part_and_reports_every_finished_cell(tmp_path, capsys):
     spec = tmp_path / "grid.yml"
     spec.write_text(SPEC)
