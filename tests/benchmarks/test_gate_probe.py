@@ -8,7 +8,7 @@ from benchmarks import gate_probe
 
 SPEC = """
 defaults:
-  methods: [egnn, hepn-res]
+  methods: [egnn, hepn-res, hepn-res-vec]
   seeds: [0]
   half_plane: false
   transfer_factor: 0
@@ -52,6 +52,23 @@ def test_held_gates_stay_at_zero_and_free_ones_move(tmp_path, capsys):
     gate_probe.main([*args, "--variants", "closed"])  # stored: not rerun
     assert "skip pursuit__N3__hepn-res__seed0__closed.json" in capsys.readouterr().out
     assert (out / "cells" / "pursuit__N3__hepn-res__seed0__closed.json").stat().st_mtime == mtime
+
+
+def test_the_one_gate_of_hepn_res_vec_is_held_and_g_h_alone_is_refused(tmp_path):
+    spec = tmp_path / "grid.yml"
+    spec.write_text(SPEC)
+    out = tmp_path / "probe"
+    args = ["--grid", str(spec), "--task", "pursuit", "--n-agents", "3", "--seeds", "0", "--out", str(out), "--smoke"]
+    gate_probe.main([*args, "--method", "hepn-res-vec", "--variants", "closed", "free_nopart"])
+    cells = {
+        v: json.loads((out / "cells" / f"pursuit__N3__hepn-res-vec__seed0__{v}.json").read_text())
+        for v in ("closed", "free_nopart")
+    }
+    assert cells["closed"]["partition"]["gate_x"] == 0.0 and "gate_h" not in cells["closed"]["partition"]
+    assert cells["free_nopart"]["partition"]["gate_x"] != 0.0
+    assert "| hepn-res-vec, closed | 0 |" in (out / "gate_probe.md").read_text()
+    with pytest.raises(ValueError, match="holding g_h alone holds nothing"):
+        gate_probe.main([*args, "--method", "hepn-res-vec", "--variants", "closed_h"])
 
 
 def test_a_policy_without_gates_is_refused():
