@@ -14,7 +14,13 @@ budget, settings, evaluation seeds and stored fields) with one intervention:
 
 - ``closed``: both gates held at 0 (their gradients zeroed, so Adam never moves them);
 - ``closed_x`` / ``closed_h``: only ``g_x`` (cluster vectors) or only ``g_h`` (cluster scalars) held;
-- ``free_nopart``: the gates free, no partition loss (the assignment trained by the PPO losses alone).
+- ``free_nopart``: the gates free, no partition loss (the assignment trained by the PPO losses alone);
+- ``closed_egnn_init``: ``closed``, started from the grid's ``egnn`` cell of the same seed: its initial
+  weights copied into the low-level EGN, the readout and the critic (:func:`copy_egnn_start`), and
+  the random state that cell's training starts from. The run then differs from that ``egnn`` cell
+  only by the cluster module trained beside it and by floating-point summation order, so it tells
+  whether a gap to EGNN on a seed is the initial draw (it scores as the ``egnn`` cell) or the
+  training (it does not).
 
 A finished cell is stored as ``<out>/cells/<task>__N<n>__<method>__seed<k>__<variant>.json`` and
 never rerun; ``<out>/gate_probe.md`` tabulates every stored cell beside the grid's own ``egnn`` and
@@ -30,21 +36,39 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import yaml
 
-from benchmarks.learning import _write_atomic, cell_name, code_version, grid_cells, run_cell
+from benchmarks.learning import _write_atomic, cell_name, cell_run_config, code_version, grid_cells, run_cell
 
 #: the methods with hierarchy gates (``residual_hierarchy=True``)
 METHODS = ("hepn-res", "hepn-res-vec")
-#: variant -> (which gates are held at 0: (g_x, g_h), config overrides)
-VARIANTS: dict[str, tuple[tuple[bool, bool], dict[str, Any]]] = {
-    "closed": ((True, True), {}),
-    "closed_x": ((True, False), {}),
-    "closed_h": ((False, True), {}),
-    "free_nopart": ((False, False), {"partition_coef": 0.0}),
+
+
+class Variant(NamedTuple):
+    """One intervention: which gates are held at 0 ``(g_x, g_h)``, config overrides, and whether the
+    run starts from the ``egnn`` cell's initial weights and random state."""
+
+    held: tuple[bool, bool]
+    overrides: dict[str, Any]
+    egnn_start: bool = False
+
+
+VARIANTS: dict[str, Variant] = {
+    "closed": Variant((True, True), {}),
+    "closed_x": Variant((True, False), {}),
+    "closed_h": Variant((False, True), {}),
+    "free_nopart": Variant((False, False), {"partition_coef": 0.0}),
+    "closed_egnn_init": Variant((True, True), {}, egnn_start=True),
 }
+#: EGNN's parameter path -> the gated HEPN's (``EGNNPolicy`` -> ``HEPNPolicy``), first match per part
+_EGNN_TO_HEPN = (
+    ("actor.", "actor.network."),
+    ("critic.network.", "critic.network.network."),
+    (".egn.", ".egn_low."),
+    (".readout.", ".neighbour_readout."),
+)
 
 
 def hold_gates(model, held: tuple[bool, bool]) -> None:
@@ -66,16 +90,101 @@ def hold_gates(model, held: tuple[bool, bool]) -> None:
         gate.register_hook(lambda grad, keep=keep: grad * keep.to(grad))
 
 
+def _hepn_key(egnn_key: str) -> str:
+    for old, new in _EGNN_TO_HEPN:
+        egnn_key = egnn_key.replace(old, new, 1)
+    return egnn_key
+
+
+def _readout_first_layer(source, target):
+    """``target``'s ``phi_o[0].weight`` with ``source``'s columns where they read the same inputs:
+    the Gram entries of the basis vectors both have (the first ones), ``h_i`` and ``m_i``."""
+    weight = target.phi_o[0].weight.detach().clone()
+    source_pairs, target_pairs = source.ego_pairs.T.tolist(), target.ego_pairs.T.tolist()
+    hidden, message = source.u_i.in_features, source.u_i.out_features
+    # the inputs, in order: [Gram pairs, h_i, extra scalars (target only), m_i]
+    columns = [target_pairs.index(pair) for pair in source_pairs]
+    columns += range(len(target_pairs), len(target_pairs) + hidden)
+    columns += range(weight.shape[1] - message, weight.shape[1])
+    weight[:, columns] = source.phi_o[0].weight.detach()
+    return weight
+
+
+def copy_egnn_start(model, egnn_model) -> int:
+    """Copy ``egnn_model``'s (an ``EGNNPolicy`` model's) parameters into the gated HEPN ``model``'s
+    low-level EGN, neighbour readout, critic and ``log_std``, where they compute the same thing.
+
+    The readout's first layer takes the EGNN columns of the inputs both have; its last layer (the
+    actor's) the EGNN rows of the basis vectors both have. What the closed gates multiply by 0 (the
+    cluster vectors' columns and rows, the cluster module, the high-level EGN) keeps HEPN's draw.
+    With the gates at 0 the two policies then compute the same actions and values.
+
+    :return: the number of tensors copied
+    :raises ValueError: a parameter of ``egnn_model`` has no place in ``model``
+    """
+    import torch
+
+    target = model.policy.state_dict()
+    readouts = {
+        name: module for name, module in model.policy.named_modules() if type(module).__name__ == "NeighbourReadout"
+    }
+    egnn_readouts = {
+        _hepn_key(name + "."): module
+        for name, module in egnn_model.policy.named_modules()
+        if type(module).__name__ == "NeighbourReadout"
+    }
+    copied = {}
+    for key, value in egnn_model.policy.state_dict().items():
+        new_key = _hepn_key(key)
+        if new_key not in target:
+            raise ValueError(f"the HEPN policy has no parameter for EGNN's {key} (looked for {new_key})")
+        old = target[new_key]
+        readout_key = next((k for k in egnn_readouts if new_key.startswith(k)), None)
+        if old.shape == value.shape:
+            copied[new_key] = value
+        elif readout_key and new_key == readout_key + "phi_o.0.weight":
+            copied[new_key] = _readout_first_layer(egnn_readouts[readout_key], readouts[readout_key[:-1]])
+        elif readout_key and new_key.startswith(readout_key + "phi_o.2."):  # the actor's basis coefficients
+            rows = old.detach().clone()
+            rows[: value.shape[0]] = value
+            copied[new_key] = rows
+        else:
+            raise ValueError(f"EGNN's {key} {tuple(value.shape)} does not fit HEPN's {new_key} {tuple(old.shape)}")
+    with torch.no_grad():
+        model.policy.load_state_dict({**target, **copied})
+    return len(copied)
+
+
+def egnn_start(model, cell: dict[str, Any]) -> None:
+    """Start ``model`` (the gated HEPN of ``cell``) as the grid's ``egnn`` cell of the same seed
+    starts: build that cell's model (which seeds every random generator as its own run does and
+    leaves them where its training begins), copy its weights (:func:`copy_egnn_start`), close it."""
+    from sb3_hepn.run.models import build_model
+
+    egnn_cell = {**cell, "method": "egnn"}
+    egnn_model = build_model(cell_run_config(egnn_cell), egnn_cell["seed"])
+    try:
+        copy_egnn_start(model, egnn_model)
+    finally:
+        egnn_model.env.close()
+
+
 def probe_cell(cell: dict[str, Any], variant: str, out: Path) -> Path:
     """Train and store one cell with ``variant``'s intervention (skipped if stored)."""
-    held, overrides = VARIANTS[variant]
+    held, overrides, from_egnn = VARIANTS[variant]
     path = out / "cells" / f"{cell_name(cell)}__{variant}.json"
     if path.exists():
         print(f"skip {path.name}: stored", flush=True)
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     cell = {**cell, "hyperparams": {**(cell.get("hyperparams") or {}), **overrides}}
-    result = run_cell(cell, code_version(), prepare=lambda model: hold_gates(model, held))
+
+    def prepare(model) -> None:
+        if from_egnn:
+            egnn_start(model, cell)
+        hold_gates(model, held)
+
+    result = run_cell(cell, code_version(), prepare=prepare)
     result["variant"] = variant
     _write_atomic(path, result)
     print(f"done {path.name}: score {result['in_dist']['normalised_score']:.3f}", flush=True)

@@ -162,6 +162,19 @@ def cell_config(cell: dict[str, Any]):
     return load_config(default_config(cell["task"]), cell["task"], cell["method"], cell.get("hyperparams"), GRID_PRESET)
 
 
+def cell_run_config(cell: dict[str, Any]):
+    """:func:`cell_config` with the cell's budget, team size, visual range and spawn (and shrunk for
+    a smoke cell): the config :func:`run_cell` builds its model from."""
+    config = cell_config(cell)
+    config.n_timesteps = cell["steps"]
+    config.env_kwargs.update(n_agents=cell["n_agents"], visual_range=cell["visual_range"])
+    if cell["half_plane"]:
+        config.env_kwargs.update(spawn="half_plane", spawn_angle=0.0)
+    if cell.get("smoke"):
+        shrink(config)
+    return config
+
+
 def cell_name(cell: dict[str, Any]) -> str:
     """The file name of a cell's result: task, team size, method and seed."""
     return f"{cell['task']}__N{cell['n_agents']}__{cell['method']}__seed{cell['seed']}"
@@ -219,13 +232,7 @@ def run_cell(cell: dict[str, Any], version: str | None = None, prepare: Callable
 
     torch.set_num_threads(cell.get("threads", 1))
     task, method, seed = cell["task"], cell["method"], cell["seed"]
-    config = cell_config(cell)
-    config.n_timesteps = cell["steps"]
-    config.env_kwargs.update(n_agents=cell["n_agents"], visual_range=cell["visual_range"])
-    if cell["half_plane"]:
-        config.env_kwargs.update(spawn="half_plane", spawn_angle=0.0)
-    if cell.get("smoke"):
-        shrink(config)
+    config = cell_run_config(cell)
 
     episodes: list[tuple[int, float, float]] = []  # (env steps, team return, wall-clock seconds)
 

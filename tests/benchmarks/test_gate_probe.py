@@ -79,3 +79,82 @@ def test_a_policy_without_gates_is_refused():
     config.env_kwargs.update(n_agents=3)
     with pytest.raises(ValueError, match="no hierarchy gates"):
         gate_probe.hold_gates(build_model(config, 0), (True, True))
+
+
+def _observations(model, steps: int = 6):
+    """Observation rows of ``model``'s env under random commands (several team layouts)."""
+    import numpy as np
+    import torch
+
+    rng = np.random.default_rng(0)
+    rows = [model.env.reset()]
+    for _ in range(steps):
+        actions = rng.uniform(-1, 1, (model.env.num_envs, *model.action_space.shape)).astype(np.float32)
+        rows.append(model.env.step(actions)[0])
+    return torch.as_tensor(np.concatenate(rows))
+
+
+def _actions_and_values(model, obs):
+    import torch
+
+    with torch.no_grad():
+        return model.policy.get_distribution(obs).distribution.mean, model.policy.predict_values(obs)
+
+
+@pytest.mark.parametrize("method", gate_probe.METHODS)
+def test_a_closed_gate_hepn_started_from_egnn_computes_egnn_actions_and_values(method):
+    import torch
+
+    from sb3_hepn.run.config import default_config, load_config
+    from sb3_hepn.run.models import build_model
+
+    def model_of(name, seed):
+        config = load_config(default_config("pursuit"), "pursuit", name)
+        config.env_kwargs.update(n_agents=4)
+        return build_model(config, seed)
+
+    egnn, hepn = model_of("egnn", 3), model_of(method, 3)
+    obs = _observations(egnn)
+    egnn_out = _actions_and_values(egnn, obs)
+    before = _actions_and_values(hepn, obs)
+    assert not torch.allclose(before[0], egnn_out[0], atol=1e-3)  # another draw: other actions
+    assert gate_probe.copy_egnn_start(hepn, egnn) == len(egnn.policy.state_dict())
+    after = _actions_and_values(hepn, obs)
+    for got, want in zip(after, egnn_out):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    # the clusters and the high-level EGN keep HEPN's own draw (the closed gates multiply them by 0)
+    drawn, copied = model_of(method, 3).policy.state_dict(), hepn.policy.state_dict()
+    ecm = [k for k in copied if ".ecm." in k or ".egn_high." in k]
+    assert ecm and all(torch.equal(copied[k], drawn[k]) for k in ecm)
+    with torch.no_grad():  # opening the gate moves the actions: the copy left the cluster branch live
+        for module in hepn.policy.modules():
+            if getattr(module, "hierarchy_gate", None) is not None:
+                module.hierarchy_gate.fill_(1.0)
+    assert not torch.allclose(_actions_and_values(hepn, obs)[0], egnn_out[0], atol=1e-4)
+
+
+def test_the_egnn_start_leaves_the_random_state_where_the_egnn_cell_begins_training(tmp_path):
+    import torch
+    import yaml
+
+    from benchmarks.learning import cell_run_config, grid_cells
+    from sb3_hepn.run.models import build_model
+
+    cells = {c["method"]: c for c in grid_cells(yaml.safe_load(SPEC), smoke=True)}
+    build_model(cell_run_config(cells["egnn"]), 0)
+    want = torch.rand(8)
+    hepn = build_model(cell_run_config(cells["hepn-res-vec"]), 0)
+    torch.rand(3)  # whatever HEPN's build and anything after it drew
+    gate_probe.egnn_start(hepn, cells["hepn-res-vec"])
+    torch.testing.assert_close(torch.rand(8), want, atol=0, rtol=0)
+
+
+def test_a_closed_egnn_init_probe_cell_is_stored_and_reported(tmp_path):
+    spec = tmp_path / "grid.yml"
+    spec.write_text(SPEC)
+    out = tmp_path / "probe"
+    args = ["--grid", str(spec), "--task", "pursuit", "--n-agents", "3", "--seeds", "0", "--out", str(out), "--smoke"]
+    gate_probe.main([*args, "--method", "hepn-res-vec", "--variants", "closed_egnn_init"])
+    cell = json.loads((out / "cells" / "pursuit__N3__hepn-res-vec__seed0__closed_egnn_init.json").read_text())
+    assert cell["partition"]["gate_x"] == 0.0 and cell["variant"] == "closed_egnn_init"
+    assert "| hepn-res-vec, closed_egnn_init | 0 |" in (out / "gate_probe.md").read_text()
