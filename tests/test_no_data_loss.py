@@ -403,9 +403,6 @@ def test_ctrl_c_at_any_moment_of_start_up_and_a_closed_pipe_leave_no_traceback(r
             stderr=subprocess.PIPE,
             text=True,
             env={**os.environ, "OMP_NUM_THREADS": "1"},
-            # as from a terminal: a harness started in the background (`cmd &`) ignores SIGINT, and a
-            # child inherits that, which would leave Ctrl-C ignored until training starts
-            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
         )
         time.sleep(float(rng.uniform(0.3, 3.0)))
         proc.send_signal(signal.SIGINT)

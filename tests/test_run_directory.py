@@ -269,6 +269,61 @@ def test_stop_request_restores_the_handlers():
     assert {s: signal.getsignal(s) for s in StopRequest.SIGNALS} == before
 
 
+@pytest.mark.parametrize("ignored", StopRequest.SIGNALS)
+def test_a_signal_inherited_as_ignored_stays_ignored(ignored):
+    previous = signal.signal(ignored, signal.SIG_IGN)
+    try:
+        with StopRequest() as stop:
+            assert signal.getsignal(ignored) is signal.SIG_IGN
+            os.kill(os.getpid(), ignored)  # nothing: neither a stop nor an interrupt
+            assert stop.signum is None
+            others = [s for s in StopRequest.SIGNALS if s != ignored]
+            assert all(signal.getsignal(s) == stop._handle for s in others)
+        assert signal.getsignal(ignored) is signal.SIG_IGN
+    finally:
+        signal.signal(ignored, previous)
+
+
+def test_under_nohup_a_closed_terminal_and_ctrl_c_of_a_background_job_do_not_stop_training(tmp_path):
+    """SIGHUP and SIGINT inherited as ignored (``nohup cmd &`` in a script): the training goes on
+    through both, from the imports on, and SIGTERM still stops it with a checkpoint."""
+    config = _config(tmp_path, n_timesteps=10**6)
+    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
+
+    def as_nohup_in_the_background() -> None:
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        preexec_fn=as_nohup_in_the_background,
+    )
+    run = run_directory(tmp_path / "runs", "rendezvous", "hepn", 0)
+
+    def wait_for_rows(n: int) -> None:
+        deadline = time.time() + 240
+        while time.time() < deadline and (not (run / "returns.csv").exists() or len(_steps(run)) < n):
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)  # during the imports
+    wait_for_rows(2)
+    for signum in (signal.SIGHUP, signal.SIGINT):  # during training
+        proc.send_signal(signum)
+    rows = len(_steps(run))
+    wait_for_rows(rows + 2)  # two more episodes: it trained on
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "interrupted: saved" in out, err
+    assert len(list((run / "checkpoints").glob("ckpt_*.zip"))) == 1
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])  # a scheduler; a closed terminal
 def test_sigterm_from_a_scheduler_saves_like_ctrl_c(tmp_path, signum):
     config = _config(tmp_path, n_timesteps=10**6)

@@ -123,8 +123,10 @@ class StopRequest:
     ask training to stop.
 
     The first signal sets :attr:`signum`, and training stops at the next update boundary (see
-    :class:`PeriodicCheckpoint`); a second one raises ``KeyboardInterrupt`` at once. The previous
-    handlers are restored on exit.
+    :class:`PeriodicCheckpoint`); a second one raises ``KeyboardInterrupt`` at once. A signal the
+    process inherited as ignored stays ignored, as Unix tools leave it: under ``nohup`` (SIGHUP
+    ignored) a closed terminal does not stop the training, nor Ctrl-C a background job of a
+    script (SIGINT ignored). The previous handlers are restored on exit.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -135,7 +137,9 @@ class StopRequest:
 
     def __enter__(self) -> StopRequest:
         if threading.current_thread() is threading.main_thread():  # the only thread that may set handlers
-            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+            self._previous = {
+                s: signal.signal(s, self._handle) for s in self.SIGNALS if signal.getsignal(s) is not signal.SIG_IGN
+            }
         return self
 
     def __exit__(self, *exc_info: Any) -> None:
