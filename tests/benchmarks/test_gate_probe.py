@@ -158,3 +158,33 @@ def test_a_closed_egnn_init_probe_cell_is_stored_and_reported(tmp_path):
     cell = json.loads((out / "cells" / "pursuit__N3__hepn-res-vec__seed0__closed_egnn_init.json").read_text())
     assert cell["partition"]["gate_x"] == 0.0 and cell["variant"] == "closed_egnn_init"
     assert "| hepn-res-vec, closed_egnn_init | 0 |" in (out / "gate_probe.md").read_text()
+
+
+def test_a_closed_gate_hepn_started_from_egnn_trains_as_the_egnn_cell_does():
+    """Same start, same random state, gates held at 0: after two updates the weights the two share
+    are the EGNN cell's to float precision (the probe isolates the initial draw)."""
+    import torch
+    import yaml
+
+    from benchmarks.learning import cell_run_config, grid_cells
+    from sb3_hepn.run.models import build_model
+
+    cells = {c["method"]: c for c in grid_cells(yaml.safe_load(SPEC), smoke=True)}
+    egnn = build_model(cell_run_config(cells["egnn"]), 0)
+    steps = 2 * egnn.n_steps * egnn.env.num_envs
+    egnn.learn(steps)
+    hepn = build_model(cell_run_config(cells["hepn-res-vec"]), 0)
+    gate_probe.egnn_start(hepn, cells["hepn-res-vec"])
+    gate_probe.hold_gates(hepn, (True, True))
+    hepn.learn(steps)
+    trained = hepn.policy.state_dict()
+    shared = {k: v for k, v in egnn.policy.state_dict().items() if trained[gate_probe._hepn_key(k)].shape == v.shape}
+    assert len(shared) > 0.9 * len(egnn.policy.state_dict())
+    moved = [
+        k
+        for k, v in shared.items()
+        if not torch.equal(v, build_model(cell_run_config(cells["egnn"]), 0).policy.state_dict()[k])
+    ]
+    assert moved  # training changed them
+    for key, value in shared.items():
+        torch.testing.assert_close(trained[gate_probe._hepn_key(key)], value, atol=1e-5, rtol=1e-4, msg=key)
