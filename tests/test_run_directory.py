@@ -269,6 +269,21 @@ def test_stop_request_restores_the_handlers():
     assert {s: signal.getsignal(s) for s in StopRequest.SIGNALS} == before
 
 
+def _long_training(tmp_path: Path, **popen_kwargs: Any) -> subprocess.Popen:
+    """``python -m sb3_hepn train`` of 10^6 steps into ``tmp_path/runs``, started in a child process."""
+    config = _config(tmp_path, n_timesteps=10**6)
+    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
+    return subprocess.Popen(
+        [sys.executable, "-m", "sb3_hepn", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        **popen_kwargs,
+    )
+
+
 @pytest.mark.parametrize("ignored", StopRequest.SIGNALS)
 def test_a_signal_inherited_as_ignored_stays_ignored(ignored):
     previous = signal.signal(ignored, signal.SIG_IGN)
@@ -287,22 +302,12 @@ def test_a_signal_inherited_as_ignored_stays_ignored(ignored):
 def test_under_nohup_a_closed_terminal_and_ctrl_c_of_a_background_job_do_not_stop_training(tmp_path):
     """SIGHUP and SIGINT inherited as ignored (``nohup cmd &`` in a script): the training goes on
     through both, from the imports on, and SIGTERM still stops it with a checkpoint."""
-    config = _config(tmp_path, n_timesteps=10**6)
-    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
 
     def as_nohup_in_the_background() -> None:
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sb3_hepn", *args],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-        preexec_fn=as_nohup_in_the_background,
-    )
+    proc = _long_training(tmp_path, preexec_fn=as_nohup_in_the_background)
     run = run_directory(tmp_path / "runs", "rendezvous", "hepn", 0)
 
     def wait_for_rows(n: int) -> None:
@@ -326,16 +331,7 @@ def test_under_nohup_a_closed_terminal_and_ctrl_c_of_a_background_job_do_not_sto
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])  # a scheduler; a closed terminal
 def test_sigterm_from_a_scheduler_saves_like_ctrl_c(tmp_path, signum):
-    config = _config(tmp_path, n_timesteps=10**6)
-    args = ["train", "--task", "rendezvous", "--config", str(config), "--runs", str(tmp_path / "runs"), "--no-progress"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sb3_hepn", *args],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )
+    proc = _long_training(tmp_path)
     run = run_directory(tmp_path / "runs", "rendezvous", "hepn", 0)
     deadline = time.time() + 240
     while time.time() < deadline and (not (run / "returns.csv").exists() or len(_steps(run)) < 3):
